@@ -1,0 +1,165 @@
+"""SE(3) helpers and local surface features (normals, curvature, covariances)."""
+
+from __future__ import annotations
+
+from typing import Optional, Tuple
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .types import FloatArray, Normals, Points, Transform
+
+
+def transform_points(T: Transform, points: Points) -> Points:
+    """Apply ``p' = R p + t`` to (N, 3) points."""
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+def rotate_vectors(T: Transform, vectors: Points) -> Points:
+    return vectors @ T[:3, :3].T
+
+
+def make_transform(R: FloatArray, t: FloatArray) -> Transform:
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t
+    return T
+
+
+def invert(T: Transform) -> Transform:
+    R = T[:3, :3]
+    return make_transform(R.T, -R.T @ T[:3, 3])
+
+
+def skew(v: FloatArray) -> FloatArray:
+    """Cross-product matrices: (..., 3) -> (..., 3, 3), ``skew(a) @ b == a x b``."""
+    v = np.asarray(v, dtype=float)
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1] = -v[..., 2]
+    out[..., 0, 2] = v[..., 1]
+    out[..., 1, 0] = v[..., 2]
+    out[..., 1, 2] = -v[..., 0]
+    out[..., 2, 0] = -v[..., 1]
+    out[..., 2, 1] = v[..., 0]
+    return out
+
+
+def so3_exp(w: FloatArray) -> FloatArray:
+    """Rodrigues' formula: rotation vector (3,) -> rotation matrix."""
+    theta = float(np.linalg.norm(w))
+    K = skew(w)
+    if theta < 1e-12:
+        return np.eye(3) + K
+    return np.eye(3) + np.sin(theta) / theta * K + (1 - np.cos(theta)) / theta**2 * (K @ K)
+
+
+def so3_log(R: FloatArray) -> FloatArray:
+    """Rotation matrix -> rotation vector (3,)."""
+    from scipy.spatial.transform import Rotation
+    return Rotation.from_matrix(R).as_rotvec()
+
+
+def se3_exp(xi: FloatArray) -> Transform:
+    """Exponential map of a twist ``xi = (omega, v)`` (rotation first)."""
+    w, v = xi[:3], xi[3:]
+    theta = float(np.linalg.norm(w))
+    R = so3_exp(w)
+    K = skew(w)
+    if theta < 1e-12:
+        V = np.eye(3) + 0.5 * K
+    else:
+        V = (np.eye(3) + (1 - np.cos(theta)) / theta**2 * K
+             + (theta - np.sin(theta)) / theta**3 * (K @ K))
+    return make_transform(R, V @ v)
+
+
+def rotation_angle(R: FloatArray) -> float:
+    """Angle of a rotation matrix in radians."""
+    c = (np.trace(R) - 1.0) / 2.0
+    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def transform_error(T: Transform, T_ref: Transform) -> Tuple[float, float]:
+    """(translation error [m], rotation error [rad]) of ``T`` against ``T_ref``."""
+    E = invert(T_ref) @ T
+    return float(np.linalg.norm(E[:3, 3])), rotation_angle(E[:3, :3])
+
+
+def project_planar(T: Transform) -> Transform:
+    """Nearest planar motion (x, y, yaw) to ``T``."""
+    yaw = np.arctan2(T[1, 0], T[0, 0])
+    c, s = np.cos(yaw), np.sin(yaw)
+    out = np.eye(4)
+    out[:2, :2] = [[c, -s], [s, c]]
+    out[:2, 3] = T[:2, 3]
+    return out
+
+
+class LocalFeatures:
+    """Normals, curvature and covariances from the k nearest neighbours (PCA).
+
+    Curvature is the surface variation ``lambda_0 / (lambda_0 + lambda_1 + lambda_2)``
+    (Pauly, Gross, Kobbelt 2002); normals point towards ``viewpoint``.
+    """
+
+    def __init__(self, normals: Normals, curvature: FloatArray, covariances: FloatArray,
+                 eigenvalues: FloatArray, eigenvectors: FloatArray) -> None:
+        self.normals = normals
+        self.curvature = curvature
+        self.covariances = covariances
+        self.eigenvalues = eigenvalues      # (N, 3) ascending
+        self.eigenvectors = eigenvectors    # (N, 3, 3), columns match eigenvalues
+
+
+def estimate_features(points: Points, k: int = 15, tree: Optional[cKDTree] = None,
+                      viewpoint: Optional[FloatArray] = None, workers: int = -1
+                      ) -> LocalFeatures:
+    """PCA of each point's k-neighbourhood (k is clipped to the cloud size)."""
+    n = points.shape[0]
+    if n < 3:
+        z = np.zeros((n, 3))
+        z[:, 2] = 1.0
+        return LocalFeatures(z, np.zeros(n), np.tile(np.eye(3) * 1e-6, (n, 1, 1)),
+                             np.zeros((n, 3)), np.tile(np.eye(3), (n, 1, 1)))
+    k = int(min(k, n))
+    if tree is None:
+        tree = cKDTree(points)
+    _, idx = tree.query(points, k=k, workers=workers)
+    nb = points[idx]                                   # (N, k, 3)
+    mean = nb.mean(axis=1, keepdims=True)
+    d = nb - mean
+    cov = np.einsum('nki,nkj->nij', d, d) / k
+    evals, evecs = np.linalg.eigh(cov)
+    evals = np.clip(evals, 0.0, None)
+    normals = evecs[:, :, 0].copy()
+    vp = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=float)
+    flip = np.einsum('ij,ij->i', normals, vp - points) < 0
+    normals[flip] *= -1
+    total = evals.sum(axis=1)
+    curvature = np.where(total > 0, evals[:, 0] / np.maximum(total, 1e-300), 0.0)
+    return LocalFeatures(normals, curvature, cov, evals, evecs)
+
+
+def regularized_covariances(features: LocalFeatures, epsilon: float) -> FloatArray:
+    """GICP plane-like covariances: eigenvalues replaced by (eps, 1, 1) (Segal 2009, Sec. III.B)."""
+    V = features.eigenvectors
+    scale = np.array([epsilon, 1.0, 1.0])
+    return np.einsum('nij,j,nkj->nik', V, scale, V)
+
+
+def voxel_downsample(points: Points, voxel_size: float) -> np.ndarray:
+    """Indices of one point per voxel: the point nearest its voxel's centroid."""
+    if voxel_size <= 0 or points.shape[0] == 0:
+        return np.arange(points.shape[0])
+    keys = np.floor(points / voxel_size).astype(np.int64)
+    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    m = counts.shape[0]
+    centroids = np.zeros((m, 3))
+    np.add.at(centroids, inverse, points)
+    centroids /= counts[:, None]
+    d2 = np.einsum('ij,ij->i', points - centroids[inverse], points - centroids[inverse])
+    order = np.lexsort((d2, inverse))
+    first = np.ones(order.shape[0], dtype=bool)
+    first[1:] = inverse[order[1:]] != inverse[order[:-1]]
+    return np.sort(order[first])
