@@ -121,6 +121,8 @@ def _replace_dataclass(owner: str, obj: Any, values: Dict[str, Any]) -> Any:
         kw[k] = _coerce(f'{owner}.{k}', v, tp, elem)
     try:
         new = dataclasses.replace(obj, **kw)
+    except ConfigError:
+        raise
     except (TypeError, ValueError) as err:
         raise ConfigError(f'{owner}: {err}') from None
     check_range(owner, new)

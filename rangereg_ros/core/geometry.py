@@ -128,7 +128,7 @@ def estimate_features(points: Points, k: int = 15, tree: Optional[cKDTree] = Non
     nb = points[idx]                                   # (N, k, 3)
     mean = nb.mean(axis=1, keepdims=True)
     d = nb - mean
-    cov = np.einsum('nki,nkj->nij', d, d) / k
+    cov = np.matmul(d.transpose(0, 2, 1), d) / k
     evals, evecs = np.linalg.eigh(cov)
     evals = np.clip(evals, 0.0, None)
     normals = evecs[:, :, 0].copy()
@@ -143,23 +143,31 @@ def estimate_features(points: Points, k: int = 15, tree: Optional[cKDTree] = Non
 def regularized_covariances(features: LocalFeatures, epsilon: float) -> FloatArray:
     """GICP plane-like covariances: eigenvalues replaced by (eps, 1, 1) (Segal 2009, Sec. III.B)."""
     V = features.eigenvectors
-    scale = np.array([epsilon, 1.0, 1.0])
-    return np.einsum('nij,j,nkj->nik', V, scale, V)
+    return np.matmul(V * np.array([epsilon, 1.0, 1.0]), V.transpose(0, 2, 1))
 
 
 def voxel_downsample(points: Points, voxel_size: float) -> np.ndarray:
-    """Indices of one point per voxel: the point nearest its voxel's centroid."""
-    if voxel_size <= 0 or points.shape[0] == 0:
-        return np.arange(points.shape[0])
+    """Indices of one point per voxel: the point nearest its voxel's centroid (sorted)."""
+    n = points.shape[0]
+    if voxel_size <= 0 or n == 0:
+        return np.arange(n)
     keys = np.floor(points / voxel_size).astype(np.int64)
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.reshape(-1)
-    m = counts.shape[0]
-    centroids = np.zeros((m, 3))
-    np.add.at(centroids, inverse, points)
-    centroids /= counts[:, None]
-    d2 = np.einsum('ij,ij->i', points - centroids[inverse], points - centroids[inverse])
-    order = np.lexsort((d2, inverse))
-    first = np.ones(order.shape[0], dtype=bool)
-    first[1:] = inverse[order[1:]] != inverse[order[:-1]]
-    return np.sort(order[first])
+    keys -= keys.min(axis=0)
+    ext = keys.max(axis=0) + 1
+    if float(ext[0]) * float(ext[1]) * float(ext[2]) < 2.0**62:
+        lin = keys[:, 0] + ext[0] * (keys[:, 1] + ext[1] * keys[:, 2])
+    else:   # huge extent: fall back to row-wise uniqueness
+        lin = np.unique(keys, axis=0, return_inverse=True)[1].reshape(-1)
+    order = np.argsort(lin, kind='stable')
+    sl = lin[order]
+    starts = np.flatnonzero(np.r_[True, sl[1:] != sl[:-1]])
+    counts = np.diff(np.r_[starts, n])
+    sp = points[order]
+    centroids = np.add.reduceat(sp, starts, axis=0) / counts[:, None]
+    d2 = np.einsum('ij,ij->i', sp - np.repeat(centroids, counts, axis=0),
+                   sp - np.repeat(centroids, counts, axis=0))
+    group = np.repeat(np.arange(len(starts)), counts)
+    # Smallest d2 within each group: sort by (group, d2) and take each group's first.
+    o2 = np.lexsort((d2, group))
+    first = np.r_[True, group[o2][1:] != group[o2][:-1]]
+    return np.sort(order[o2[first]])

@@ -62,6 +62,8 @@ class Registry(Generic[T]):
                 f'known: {", ".join(sorted(known)) or "none"}')
         try:
             return cls(**params)
+        except ConfigError:
+            raise
         except (TypeError, ValueError) as err:
             raise ConfigError(f'{self.stage}.{name}: {err}') from None
 
@@ -74,7 +76,9 @@ def check_range(owner: str, obj: Any) -> None:
         if rng is not None and value is not None:
             lo, hi = rng
             if (lo is not None and value < lo) or (hi is not None and value > hi):
-                raise ConfigError(f'{owner}.{f.name} must be in [{lo}, {hi}], got {value!r}')
+                want = (f'in [{lo}, {hi}]' if lo is not None and hi is not None
+                        else f'>= {lo}' if lo is not None else f'<= {hi}')
+                raise ConfigError(f'{owner}.{f.name} must be {want}, got {value!r}')
         choices = f.metadata.get('choices')
         if choices is not None and value not in choices:
             raise ConfigError(

@@ -1,0 +1,348 @@
+"""The ICP loop (Besl and McKay 1992) over the six Rusinkiewicz-Levoy (2001) stages.
+
+``Registration`` composes one variant per stage from a :class:`RegistrationConfig`;
+``prepare_target`` builds the target's search structures once (per schedule level), and
+``register`` runs select -> match -> reject -> weight -> minimise until convergence, coarse
+to fine over ``schedule.scales``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+import time
+from typing import Any, Dict, List, Optional
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .config import load_config, RegistrationConfig
+from .geometry import (estimate_features, project_planar, regularized_covariances,
+                       rotate_vectors, rotation_angle, transform_points)
+from .matching import MATCHERS, PreparedTarget
+from .metrics import METRICS, PLANAR_IDX
+from .rejection import RejectionContext
+from .solvers import SOLVERS
+from .types import as_points, Correspondences, FloatArray, RegistrationError, Transform
+
+
+@dataclass(frozen=True)
+class Degeneracy:
+    """Conditioning of the final normal equations.
+
+    Rotation is scaled by the source's RMS radius so that all six (or three) directions
+    are in metres; ``weak_directions`` are the unit twists (rx, ry, rz, tx, ty, tz) whose
+    eigenvalue is below ``1e-2`` of the largest (Gelfand et al. 2003; Zhang, Kaess and
+    Singh 2016 call such directions degenerate).
+    """
+
+    condition_number: float
+    eigenvalues: FloatArray
+    weak_directions: FloatArray
+    degenerate: bool
+
+    def as_dict(self) -> Dict[str, Any]:
+        return {'condition_number': self.condition_number,
+                'eigenvalues': self.eigenvalues.tolist(),
+                'weak_directions': self.weak_directions.tolist(), 'degenerate': self.degenerate}
+
+
+@dataclass(frozen=True)
+class RegistrationResult:
+    """Outcome of one registration.
+
+    ``T_target_source`` maps source points into the target frame. ``rmse`` is the RMS of
+    the metric's residuals over the final inlier pairs [m] (lower is better); ``fitness``
+    is inliers / sampled source points (higher is better). ``correspondences`` (K, 2)
+    holds (row in the original source array, target index); ``covariance`` is the 6x6
+    covariance of the pose error (rx, ry, rz, tx, ty, tz), ``sigma^2 H^-1``.
+    """
+
+    T_target_source: Transform
+    converged: bool
+    iterations: int
+    rmse: float
+    fitness: float
+    correspondences: np.ndarray
+    residuals: FloatArray
+    weights: FloatArray
+    history: List[Dict[str, float]]
+    covariance: FloatArray
+    degeneracy: Degeneracy
+    time_s: float
+    num_source_samples: int = 0
+    extra: Dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def num_correspondences(self) -> int:
+        return int(self.correspondences.shape[0])
+
+    def summary(self) -> Dict[str, Any]:
+        """JSON-ready summary (the CLI's ``--json``)."""
+        return {'T_target_source': self.T_target_source.tolist(), 'converged': self.converged,
+                'iterations': self.iterations, 'rmse': self.rmse, 'fitness': self.fitness,
+                'num_correspondences': self.num_correspondences, 'time_s': self.time_s,
+                'condition_number': self.degeneracy.condition_number,
+                'degenerate': self.degeneracy.degenerate}
+
+    def __repr__(self) -> str:
+        return (f'RegistrationResult(converged={self.converged}, iterations={self.iterations}, '
+                f'rmse={self.rmse:.6g}, fitness={self.fitness:.3f}, '
+                f'pairs={self.num_correspondences}, time_s={self.time_s:.4f})')
+
+
+class PreparedTargets:
+    """A target prepared for every schedule level (reusable across registrations)."""
+
+    def __init__(self, levels: List[PreparedTarget], scales, time_s: float) -> None:
+        self.levels = levels
+        self.scales = tuple(scales)
+        self.time_s = time_s
+
+
+class Registration:
+    """An ICP pipeline: one variant per stage, built and validated from a configuration."""
+
+    def __init__(self, config: Optional[RegistrationConfig] = None) -> None:
+        self.config = (config or load_config()).validate()
+        c = self.config
+        self.sampler = c.sampling.selected()
+        self.matcher = c.matching.selected()
+        self.weighter = c.weighting.selected()
+        self.rejectors = c.rejection.selected()
+        self.metric = METRICS.create(c.metric)
+        self.solver = SOLVERS.create(c.solver)
+        self.planar = c.dof == 'planar'
+        gates = [r.max_distance for r in self.rejectors if r.name == 'max_distance']
+        self.max_distance = min(gates) if gates else np.inf
+
+    def __repr__(self) -> str:
+        return f'Registration({self.config!r})'
+
+    # ------------------------------------------------------------------ target
+    def prepare_target(self, target: Any, normals: Optional[FloatArray] = None,
+                       organized_shape=None) -> PreparedTargets:
+        """Build search structures and features for every schedule level."""
+        if isinstance(target, PreparedTargets):
+            return target
+        t0 = time.perf_counter()
+        c = self.config
+        model = None
+        if hasattr(target, 'closest_points'):
+            model = target
+            pts = getattr(target, 'points', None)
+            if pts is None or getattr(target, 'is_point_set', False) is False:
+                lo, hi = target.bounds()
+                diag = float(np.linalg.norm(np.asarray(hi) - np.asarray(lo)))
+                spacing = getattr(self.sampler, 'voxel_size', 0.0) or diag / 200.0
+                pts = target.sample_points(min(spacing, diag / 50.0))
+            if normals is None and getattr(target, 'point_normals', None) is not None:
+                normals = target.point_normals
+            target_pts = as_points(pts, 'target')
+        else:
+            target_pts = as_points(target, 'target')
+        target_pts, normals = _finite(target_pts, normals)
+        if len(target_pts) == 0:
+            raise RegistrationError('the target has no finite points')
+        f = c.features
+        levels = []
+        for s in c.schedule.scales:
+            if c.sampling_apply_to in ('target', 'both') and model is None:
+                tn = normals
+                if getattr(self.sampler, 'needs_normals', False) and tn is None:
+                    tn = estimate_features(target_pts, f.k_neighbors).normals
+                idx = self.sampler(target_pts, tn, s)
+            else:
+                idx = np.arange(len(target_pts))
+            levels.append(PreparedTarget(
+                target_pts[idx], f.k_neighbors, f.covariance_epsilon, model=model,
+                organized_shape=organized_shape if len(idx) == len(target_pts) else None,
+                viewpoint=np.array([f.viewpoint_x, f.viewpoint_y, f.viewpoint_z]),
+                normals=None if normals is None else normals[idx]))
+        return PreparedTargets(levels, c.schedule.scales, time.perf_counter() - t0)
+
+    # ------------------------------------------------------------------ register
+    def register(self, source: Any, target: Any,
+                 init_T_target_source: Optional[Transform] = None,
+                 source_normals: Optional[FloatArray] = None) -> RegistrationResult:
+        """Align ``source`` to ``target`` starting from ``init_T_target_source``."""
+        t_start = time.perf_counter()
+        c = self.config
+        src = as_points(getattr(source, 'points', source), 'source')
+        src_rows = np.arange(len(src))
+        finite = np.all(np.isfinite(src), axis=1)
+        if not finite.all():
+            src, src_rows = src[finite], src_rows[finite]
+            source_normals = None if source_normals is None else source_normals[finite]
+        if len(src) < self.metric.min_pairs:
+            raise RegistrationError(
+                f'the source has {len(src)} finite points; {self.config.metric} needs at least '
+                f'{self.metric.min_pairs}')
+        T = np.eye(4) if init_T_target_source is None else np.array(
+            init_T_target_source, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ValueError(f'Expected `init_T_target_source` to be a finite 4x4 matrix, '
+                             f'got shape {T.shape}')
+        if self.planar:
+            T = project_planar(T)
+        targets = self.prepare_target(target)
+        history: List[Dict[str, float]] = []
+        converged = False
+        total_iter = 0
+        last = None
+        for level, (scale, tgt) in enumerate(zip(targets.scales, targets.levels)):
+            pts, nrm, cov, curv, rows = self._prepare_source(src, source_normals, scale)
+            gate = self.max_distance * scale
+            converged = False
+            prev_cost = None
+            for it in range(c.convergence.max_iterations):
+                corr, w = self._pairs(T, pts, nrm, cov, curv, tgt, gate, scale)
+                if len(corr) < self.metric.min_pairs:
+                    raise RegistrationError(
+                        f'only {len(corr)} correspondences within {gate:.4g} m at iteration '
+                        f'{total_iter}; {c.metric} needs {self.metric.min_pairs} (is the '
+                        'initial guess or the max_distance gate too far off?)')
+                delta = self.solver.step(self.metric, corr, w, self.planar)
+                if not np.all(np.isfinite(delta)):
+                    raise RegistrationError('the minimiser returned a non-finite update')
+                T = delta @ T
+                if self.planar:
+                    T = project_planar(T)
+                total_iter += 1
+                dt = float(np.linalg.norm(delta[:3, 3]))
+                dr = rotation_angle(delta[:3, :3])
+                r = self.metric.residuals(corr)
+                cost = float(np.sum(w * r * r) / max(np.sum(w), 1e-300))
+                history.append({'level': level, 'iteration': total_iter,
+                                'num_correspondences': len(corr),
+                                'rmse': float(np.sqrt(cost)),
+                                'fitness': len(corr) / len(pts), 'delta_translation': dt,
+                                'delta_rotation': dr})
+                rel = (abs(prev_cost - cost) / max(prev_cost, 1e-300)
+                       if prev_cost is not None else np.inf)
+                prev_cost = cost
+                if (dt < c.convergence.translation_tol and dr < c.convergence.rotation_tol) \
+                        or rel < c.convergence.relative_error_tol:
+                    converged = True
+                    break
+            last = (pts, nrm, cov, curv, rows, tgt, gate, scale)
+        pts, nrm, cov, curv, rows, tgt, gate, scale = last
+        corr, w = self._pairs(T, pts, nrm, cov, curv, tgt, gate, scale)
+        if len(corr) < self.metric.min_pairs:
+            raise RegistrationError(f'only {len(corr)} correspondences at the solution')
+        r = self.metric.residuals(corr)
+        covariance, degeneracy = self._uncertainty(corr, w, pts)
+        pairs = np.stack([src_rows[rows[corr.source_idx]], corr.target_idx], axis=1)
+        return RegistrationResult(
+            T_target_source=T, converged=converged, iterations=total_iter,
+            rmse=float(np.sqrt(np.mean(r * r))), fitness=len(corr) / len(pts),
+            correspondences=pairs, residuals=r, weights=w, history=history,
+            covariance=covariance, degeneracy=degeneracy,
+            time_s=time.perf_counter() - t_start, num_source_samples=len(pts),
+            extra={'target_points': corr.target_points})
+
+    # ------------------------------------------------------------------ helpers
+    def _needs_source_features(self) -> bool:
+        m = self.metric
+        return bool(m.needs_source_normals or m.needs_covariances
+                    or getattr(self.matcher, 'needs_source_normals', False)
+                    or self.weighter.name == 'normal_compatibility'
+                    or any(r.name == 'normal_angle' for r in self.rejectors))
+
+    def _prepare_source(self, src, source_normals, scale):
+        c = self.config
+        f = c.features
+        vp = np.array([f.viewpoint_x, f.viewpoint_y, f.viewpoint_z])
+        if c.sampling_apply_to in ('source', 'both'):
+            pre = source_normals
+            if getattr(self.sampler, 'needs_normals', False) and pre is None:
+                pre = estimate_features(src, f.k_neighbors, viewpoint=vp).normals
+            rows = self.sampler(src, pre, scale)
+        else:
+            rows = np.arange(len(src))
+        pts = src[rows]
+        nrm = cov = curv = None
+        if self._needs_source_features() or self.metric.needs_target_normals:
+            feats = estimate_features(pts, f.k_neighbors, cKDTree(pts), vp)
+            nrm = feats.normals if source_normals is None else source_normals[rows]
+            curv = feats.curvature
+            if self.metric.needs_covariances:
+                cov = regularized_covariances(feats, f.covariance_epsilon)
+        return pts, nrm, cov, curv, rows
+
+    def _pairs(self, T, pts, nrm, cov, curv, tgt: PreparedTarget, gate, scale):
+        moved = transform_points(T, pts)
+        mn = None if nrm is None else rotate_vectors(T, nrm)
+        if self.matcher.name == 'compatible':
+            corr = self.matcher(moved, tgt, gate, mn, curv)
+        else:
+            corr = self.matcher(moved, tgt, gate, mn)
+        si = corr.source_idx
+        if mn is not None:
+            corr.source_normals = mn[si]
+        if corr.target_normals is None and (self.metric.needs_target_normals
+                                            or mn is not None):
+            corr.target_normals = tgt.normals[corr.target_idx]
+        if cov is not None:
+            R = T[:3, :3]
+            corr.source_cov = np.matmul(np.matmul(R, cov[si]), R.T)
+            if tgt.model is not None and not getattr(tgt.model, 'is_point_set', False):
+                corr.target_cov = _plane_cov(corr.target_normals, tgt.covariance_epsilon)
+            else:
+                corr.target_cov = tgt.covariances[corr.target_idx]
+        ctx = RejectionContext(scale=scale, source=moved, target=tgt)
+        for rej in self.rejectors:
+            if len(corr) == 0:
+                break
+            keep = rej(corr, ctx)
+            if not keep.all():
+                corr = corr.subset(keep)
+        r = self.metric.residuals(corr) if len(corr) else np.zeros(0)
+        w = self.weighter(corr, r, gate) if len(corr) else np.zeros(0)
+        nz = w > 0
+        if not nz.all():
+            corr, w = corr.subset(nz), w[nz]
+        return corr, w
+
+    def _uncertainty(self, corr: Correspondences, w, pts):
+        """Covariance ``sigma^2 H^-1`` and conditioning of the metric's normal equations."""
+        H, _, cost, nres = self.metric.system(corr, w)
+        ndof = 3 if self.planar else 6
+        sigma2 = cost / max(nres - ndof, 1)
+        c = pts - pts.mean(axis=0)
+        L = float(np.sqrt(np.mean(np.einsum('ij,ij->i', c, c)))) or 1.0
+        S = np.diag([1.0 / L] * 3 + [1.0] * 3)
+        idx = PLANAR_IDX if self.planar else np.arange(6)
+        Hs = (S @ H @ S)[np.ix_(idx, idx)]
+        lam, vec = np.linalg.eigh(Hs)
+        lam = np.clip(lam, 0.0, None)
+        cond = float(lam[-1] / lam[0]) if lam[0] > 0 else float('inf')
+        weak = lam < 1e-2 * max(lam[-1], 1e-300)
+        dirs = np.zeros((int(weak.sum()), 6))
+        if weak.any():
+            full = vec[:, weak].T
+            dirs[:, idx] = full
+        cov = np.zeros((6, 6))
+        Hr = H[np.ix_(idx, idx)]
+        try:
+            cov[np.ix_(idx, idx)] = sigma2 * np.linalg.pinv(Hr)
+        except np.linalg.LinAlgError:
+            cov[:] = np.inf
+        return cov, Degeneracy(cond, lam, dirs, bool(weak.any()))
+
+
+def _plane_cov(normals, eps):
+    """Plane-like covariance ``I - (1 - eps) n n^T`` for analytic targets (Segal 2009)."""
+    return np.eye(3)[None] - (1.0 - eps) * np.einsum('ni,nj->nij', normals, normals)
+
+
+def _finite(points, normals):
+    ok = np.all(np.isfinite(points), axis=1)
+    if ok.all():
+        return points, normals
+    return points[ok], None if normals is None else normals[ok]
+
+
+def register(source: Any, target: Any, config: Optional[RegistrationConfig] = None,
+             init_T_target_source: Optional[Transform] = None) -> RegistrationResult:
+    """One-call registration of ``source`` onto ``target`` (arrays or models)."""
+    return Registration(config).register(source, target, init_T_target_source)

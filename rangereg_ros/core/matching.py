@@ -1,0 +1,296 @@
+"""Stage 2 of Rusinkiewicz-Levoy (2001): pairing source points with the target.
+
+A :class:`PreparedTarget` holds what is expensive to build once per target (k-d tree,
+normals, curvature, covariances, a range image); matchers are cheap value objects.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Dict, Optional, Protocol, Tuple
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .geometry import estimate_features, LocalFeatures, regularized_covariances
+from .registry import check_range, Registry
+from .types import Correspondences, FloatArray, Normals, Points
+
+
+class PreparedTarget:
+    """A registration target with its search structures and surface features.
+
+    ``points`` is the (possibly down-sampled) target cloud. When the target is an
+    analytic or mesh model (``model``), closest-point queries go to the model itself
+    (exact), and ``points`` is a dense sampling of it used by the other matchers.
+    """
+
+    def __init__(self, points: Points, k_neighbors: int = 15, covariance_epsilon: float = 1e-3,
+                 model: Any = None, organized_shape: Optional[Tuple[int, int]] = None,
+                 viewpoint: Optional[FloatArray] = None,
+                 normals: Optional[Normals] = None) -> None:
+        self.points = np.ascontiguousarray(points, dtype=np.float64)
+        self.model = model
+        self.k_neighbors = k_neighbors
+        self.covariance_epsilon = covariance_epsilon
+        self.organized_shape = organized_shape
+        self.viewpoint = viewpoint
+        self.tree = cKDTree(self.points) if len(self.points) else None
+        self._features: Optional[LocalFeatures] = None
+        self._given_normals = normals
+        self._cov: Optional[FloatArray] = None
+        self._boundary: Optional[np.ndarray] = None
+        self.cache: Dict[str, Any] = {}
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+    @property
+    def features(self) -> LocalFeatures:
+        if self._features is None:
+            self._features = estimate_features(self.points, self.k_neighbors, self.tree,
+                                               self.viewpoint)
+            if self._given_normals is not None:
+                self._features.normals = self._given_normals
+        return self._features
+
+    @property
+    def normals(self) -> Normals:
+        if self._given_normals is not None:
+            return self._given_normals
+        return self.features.normals
+
+    @property
+    def curvature(self) -> FloatArray:
+        return self.features.curvature
+
+    @property
+    def covariances(self) -> FloatArray:
+        if self._cov is None:
+            self._cov = regularized_covariances(self.features, self.covariance_epsilon)
+        return self._cov
+
+    @property
+    def boundary(self) -> np.ndarray:
+        """Points on the border of the sampled surface (Turk and Levoy 1994).
+
+        A point is on the border when the centroid of its neighbours, projected into the
+        tangent plane, lies far from it compared to the neighbourhood radius.
+        """
+        if self._boundary is None:
+            if self.model is not None and hasattr(self.model, 'boundary_mask'):
+                self._boundary = self.model.boundary_mask(self.points)
+            else:
+                k = min(self.k_neighbors, len(self))
+                dist, idx = self.tree.query(self.points, k=k, workers=-1)
+                off = self.points[idx].mean(axis=1) - self.points
+                nrm = self.normals
+                off -= np.einsum('ij,ij->i', off, nrm)[:, None] * nrm
+                radius = np.maximum(dist[:, -1], 1e-12)
+                self._boundary = np.linalg.norm(off, axis=1) > 0.33 * radius
+        return self._boundary
+
+
+class Matcher(Protocol):
+    name: str
+    needs_source_normals: bool
+
+    def __call__(self, source: Points, target: PreparedTarget, max_distance: float,
+                 source_normals: Optional[Normals] = None) -> Correspondences: ...
+
+
+MATCHERS: Registry[Matcher] = Registry('matching')
+
+
+def _pairs(src_idx, tgt_idx, source, target: PreparedTarget, tgt_points=None,
+           tgt_normals=None) -> Correspondences:
+    tp = target.points[tgt_idx] if tgt_points is None else tgt_points
+    d = np.linalg.norm(source[src_idx] - tp, axis=1)
+    return Correspondences(source_idx=src_idx, target_idx=tgt_idx,
+                           source_points=source[src_idx], target_points=tp, distances=d,
+                           target_normals=tgt_normals)
+
+
+class _Checked:
+    needs_source_normals = False
+
+    def __post_init__(self) -> None:
+        check_range(f'matching.{self.name}', self)
+
+
+@MATCHERS.register('closest_point')
+@dataclass(frozen=True)
+class ClosestPointMatcher(_Checked):
+    """The closest target point (Besl and McKay 1992), by k-d tree (Zhang 1994).
+
+    For mesh and analytic targets the exact closest point on the model is used.
+    """
+
+    def __call__(self, source, target, max_distance, source_normals=None):
+        if target.model is not None and not getattr(target.model, 'is_point_set', False):
+            cp = target.model.closest_points(source)
+            keep = np.flatnonzero(cp.distances <= max_distance)
+            c = _pairs(keep, cp.index[keep], source, target, cp.points[keep], cp.normals[keep])
+            return c
+        bound = max_distance if np.isfinite(max_distance) else np.inf
+        d, j = target.tree.query(source, k=1, distance_upper_bound=bound, workers=-1)
+        keep = np.flatnonzero(np.isfinite(d))
+        return _pairs(keep, j[keep], source, target)
+
+
+@MATCHERS.register('normal_shooting')
+@dataclass(frozen=True)
+class NormalShootingMatcher(_Checked):
+    """Normal shooting (Chen and Medioni 1992): the target point nearest the line through
+    the source point along its normal, among its ``k`` nearest target points."""
+
+    k: int = field(default=10, metadata={'doc': 'candidates per source point', 'range': (1, 100)})
+    needs_source_normals = True
+
+    def __call__(self, source, target, max_distance, source_normals=None):
+        k = min(self.k, len(target))
+        bound = max_distance if np.isfinite(max_distance) else np.inf
+        d, j = target.tree.query(source, k=k, distance_upper_bound=bound, workers=-1)
+        d, j = d.reshape(len(source), k), j.reshape(len(source), k)
+        valid = np.isfinite(d)
+        jj = np.where(valid, j, 0)
+        off = target.points[jj] - source[:, None, :]
+        along = np.einsum('nkj,nj->nk', off, source_normals)
+        perp_sq = np.einsum('nkj,nkj->nk', off, off) - along**2
+        perp_sq[~valid] = np.inf
+        best = np.argmin(perp_sq, axis=1)
+        keep = np.flatnonzero(valid[np.arange(len(source)), best])
+        return _pairs(keep, jj[keep, best[keep]], source, target)
+
+
+@MATCHERS.register('projection')
+@dataclass(frozen=True)
+class ProjectionMatcher(_Checked):
+    """Reverse calibration (Blais and Levine 1995): project each source point into the
+    target's range image and pair it with the point stored in that pixel.
+
+    ``camera`` chooses the projection: ``spherical`` (spinning LiDAR, azimuth/elevation
+    pixels), ``pinhole`` (intrinsics ``fx fy cx cy``) or ``organized`` (the target cloud's
+    own row/column grid, which needs an organized target). ``window`` searches a small
+    neighbourhood of the pixel for the nearest stored point.
+    """
+
+    camera: str = field(default='spherical', metadata={
+        'doc': 'spherical | pinhole | organized', 'choices': ('spherical', 'pinhole', 'organized')})
+    width: int = field(default=1024, metadata={'doc': 'range-image columns', 'range': (4, None)})
+    height: int = field(default=64, metadata={'doc': 'range-image rows', 'range': (1, None)})
+    fx: float = field(default=525.0, metadata={'doc': 'pinhole focal length x [px]'})
+    fy: float = field(default=525.0, metadata={'doc': 'pinhole focal length y [px]'})
+    cx: float = field(default=319.5, metadata={'doc': 'pinhole principal point x [px]'})
+    cy: float = field(default=239.5, metadata={'doc': 'pinhole principal point y [px]'})
+    window: int = field(default=1, metadata={'doc': 'half-size of the pixel search window',
+                                             'range': (0, 10)})
+
+    def _pixels(self, pts: Points, target: PreparedTarget, image_key: str):
+        if self.camera == 'pinhole':
+            z = pts[:, 2]
+            with np.errstate(divide='ignore', invalid='ignore'):
+                u = np.round(self.fx * pts[:, 0] / z + self.cx)
+                v = np.round(self.fy * pts[:, 1] / z + self.cy)
+            ok = (z > 0) & np.isfinite(u) & np.isfinite(v)
+            return u, v, ok, self.width, self.height
+        if self.camera == 'organized':
+            raise RuntimeError('unreachable')
+        rng = np.linalg.norm(pts, axis=1)
+        az = np.arctan2(pts[:, 1], pts[:, 0])
+        el = np.arcsin(np.clip(pts[:, 2] / np.maximum(rng, 1e-12), -1, 1))
+        lo, hi = target.cache[image_key + ':el']
+        u = np.floor((az + np.pi) / (2 * np.pi) * self.width) % self.width
+        v = np.round((el - lo) / max(hi - lo, 1e-9) * (self.height - 1))
+        return u, v, rng > 0, self.width, self.height
+
+    def _image(self, target: PreparedTarget) -> Tuple[np.ndarray, int, int]:
+        key = f'range_image:{self.camera}:{self.width}x{self.height}:{self.fx},{self.fy},' \
+              f'{self.cx},{self.cy}'
+        if key in target.cache:
+            return target.cache[key]
+        if self.camera == 'organized':
+            if target.organized_shape is None:
+                from .types import ConfigError
+                raise ConfigError('matching.projection.camera organized needs an organized '
+                                  'target (height x width grid)')
+            h, w = target.organized_shape
+            img = np.arange(h * w).reshape(h, w)
+            target.cache[key] = (img, w, h)
+            return target.cache[key]
+        if self.camera == 'spherical':
+            p = target.points
+            el = np.arcsin(np.clip(p[:, 2] / np.maximum(np.linalg.norm(p, axis=1), 1e-12), -1, 1))
+            target.cache[key + ':el'] = (float(el.min()), float(el.max()))
+        u, v, ok, w, h = self._pixels(target.points, target, key)
+        img = -np.ones((h, w), dtype=np.intp)
+        ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        idx = np.flatnonzero(ok)
+        # Nearest point wins a pixel: write far points first so near ones overwrite them.
+        order = idx[np.argsort(-np.linalg.norm(target.points[idx], axis=1))]
+        img[v[order].astype(int), u[order].astype(int)] = order
+        target.cache[key] = (img, w, h)
+        return target.cache[key]
+
+    def __call__(self, source, target, max_distance, source_normals=None):
+        img, w, h = self._image(target)
+        if self.camera == 'organized':
+            # Pixel of a source point = pixel of its nearest target point's grid cell.
+            _, j = target.tree.query(source, k=1, workers=-1)
+            u, v = (j % w).astype(float), (j // w).astype(float)
+            ok = np.ones(len(source), dtype=bool)
+        else:
+            key = f'range_image:{self.camera}:{self.width}x{self.height}:{self.fx},' \
+                  f'{self.fy},{self.cx},{self.cy}'
+            u, v, ok, _, _ = self._pixels(source, target, key)
+        ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        best_d = np.full(len(source), np.inf)
+        best_j = np.full(len(source), -1, dtype=np.intp)
+        ui = np.where(ok, u, 0).astype(int)
+        vi = np.where(ok, v, 0).astype(int)
+        for dv in range(-self.window, self.window + 1):
+            for du in range(-self.window, self.window + 1):
+                vv = np.clip(vi + dv, 0, h - 1)
+                uu = (ui + du) % w if self.camera == 'spherical' else np.clip(ui + du, 0, w - 1)
+                j = img[vv, uu]
+                valid = ok & (j >= 0)
+                dd = np.full(len(source), np.inf)
+                dd[valid] = np.linalg.norm(source[valid] - target.points[j[valid]], axis=1)
+                better = dd < best_d
+                best_d[better] = dd[better]
+                best_j[better] = j[better]
+        keep = np.flatnonzero(best_d <= max_distance)
+        return _pairs(keep, best_j[keep], source, target)
+
+
+@MATCHERS.register('compatible')
+@dataclass(frozen=True)
+class CompatibleMatcher(_Checked):
+    """Matching using invariants: the closest of the ``k`` nearest target points whose
+    normal and curvature agree with the source point's (Pulli 1999; Sharp, Lee and
+    Wehe 2002 use curvature and other invariants to restrict candidates)."""
+
+    k: int = field(default=8, metadata={'doc': 'candidates per source point', 'range': (1, 100)})
+    max_normal_angle: float = field(default=0.785, metadata={
+        'doc': 'largest normal angle between compatible points [rad]', 'range': (0.0, 3.1416)})
+    max_curvature_difference: float = field(default=0.05, metadata={
+        'doc': 'largest surface-variation difference', 'range': (0.0, 1.0)})
+    needs_source_normals = True
+
+    def __call__(self, source, target, max_distance, source_normals=None,
+                 source_curvature=None):
+        k = min(self.k, len(target))
+        bound = max_distance if np.isfinite(max_distance) else np.inf
+        d, j = target.tree.query(source, k=k, distance_upper_bound=bound, workers=-1)
+        d, j = d.reshape(len(source), k), j.reshape(len(source), k)
+        valid = np.isfinite(d)
+        jj = np.where(valid, j, 0)
+        cos = np.abs(np.einsum('nkj,nj->nk', target.normals[jj], source_normals))
+        valid &= cos >= np.cos(self.max_normal_angle)
+        if source_curvature is not None:
+            valid &= (np.abs(target.curvature[jj] - source_curvature[:, None])
+                      <= self.max_curvature_difference)
+        d = np.where(valid, d, np.inf)
+        best = np.argmin(d, axis=1)
+        keep = np.flatnonzero(np.isfinite(d[np.arange(len(source)), best]))
+        return _pairs(keep, jj[keep, best[keep]], source, target)

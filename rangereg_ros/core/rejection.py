@@ -1,0 +1,169 @@
+"""Stage 4 of Rusinkiewicz-Levoy (2001): rejecting outlier pairs.
+
+Rejectors return a keep-mask; the configured list is applied in order, each on the pairs
+the previous ones kept (libpointmatcher's multiplicative outlier weights, as booleans).
+Distance thresholds are multiplied by the schedule's level ``scale``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .registry import check_range, Registry
+from .types import BoolArray, Correspondences
+
+REJECTORS: Registry['Rejector'] = Registry('rejection')
+
+
+class Rejector(Protocol):
+    name: str
+
+    def __call__(self, corr: Correspondences, ctx: 'RejectionContext') -> BoolArray: ...
+
+
+@dataclass
+class RejectionContext:
+    """What rejectors may need besides the pairs: the level scale, the sampled source
+    (transformed) for reciprocity, and the prepared target for boundaries."""
+
+    scale: float
+    source: np.ndarray
+    target: object
+
+
+class _Checked:
+    def __post_init__(self) -> None:
+        check_range(f'rejection.{self.name}', self)
+
+
+@REJECTORS.register('max_distance')
+@dataclass(frozen=True)
+class MaxDistanceRejector(_Checked):
+    """Pairs farther apart than ``max_distance`` (Zhang 1994's fixed gate)."""
+
+    max_distance: float = field(default=1.0, metadata={
+        'doc': 'largest pair distance [m] (scaled by schedule.scales)', 'range': (0.0, None)})
+
+    def __call__(self, corr, ctx):
+        return corr.distances <= self.max_distance * ctx.scale
+
+
+@REJECTORS.register('trimmed')
+@dataclass(frozen=True)
+class TrimmedRejector(_Checked):
+    """Keep the ``ratio`` fraction of pairs with the smallest distances (Chetverikov 2002)."""
+
+    ratio: float = field(default=0.9, metadata={'doc': 'fraction kept', 'range': (0.01, 1.0)})
+
+    def __call__(self, corr, ctx):
+        if len(corr) == 0:
+            return np.zeros(0, dtype=bool)
+        return corr.distances <= np.quantile(corr.distances, self.ratio)
+
+
+@REJECTORS.register('sigma')
+@dataclass(frozen=True)
+class SigmaRejector(_Checked):
+    """Pairs farther than ``k`` standard deviations above the mean distance (Masuda 1996)."""
+
+    k: float = field(default=2.5, metadata={'doc': 'standard deviations', 'range': (0.0, None)})
+
+    def __call__(self, corr, ctx):
+        d = corr.distances
+        if len(d) == 0:
+            return np.zeros(0, dtype=bool)
+        return d <= d.mean() + self.k * d.std()
+
+
+@REJECTORS.register('median')
+@dataclass(frozen=True)
+class MedianRejector(_Checked):
+    """Pairs farther than ``factor`` times the median distance (Diebel et al. 2004)."""
+
+    factor: float = field(default=3.0, metadata={'doc': 'multiple of the median distance',
+                                                 'range': (0.0, None)})
+
+    def __call__(self, corr, ctx):
+        d = corr.distances
+        if len(d) == 0:
+            return np.zeros(0, dtype=bool)
+        return d <= self.factor * np.median(d)
+
+
+@REJECTORS.register('normal_angle')
+@dataclass(frozen=True)
+class NormalAngleRejector(_Checked):
+    """Pairs whose normals differ by more than ``max_angle`` (Zhang 1994; Pulli 1999)."""
+
+    max_angle: float = field(default=0.785, metadata={'doc': 'largest normal angle [rad]',
+                                                      'range': (0.0, 3.1416)})
+
+    def __call__(self, corr, ctx):
+        if corr.source_normals is None or corr.target_normals is None:
+            return np.ones(len(corr), dtype=bool)
+        cos = np.einsum('ij,ij->i', corr.source_normals, corr.target_normals)
+        return cos >= np.cos(self.max_angle)
+
+
+@REJECTORS.register('boundary')
+@dataclass(frozen=True)
+class BoundaryRejector(_Checked):
+    """Pairs whose target point lies on the target's border (Turk and Levoy 1994), which
+    otherwise drag partially overlapping scans together."""
+
+    def __call__(self, corr, ctx):
+        target = ctx.target
+        if len(corr) == 0 or target.model is not None and not getattr(
+                target.model, 'is_point_set', False) and not hasattr(target.model, 'boundary_mask'):
+            return np.ones(len(corr), dtype=bool)
+        idx = corr.target_idx
+        ok = (idx >= 0) & (idx < len(target))
+        keep = np.ones(len(corr), dtype=bool)
+        keep[ok] = ~target.boundary[idx[ok]]
+        return keep
+
+
+@REJECTORS.register('one_to_one')
+@dataclass(frozen=True)
+class OneToOneRejector(_Checked):
+    """Reciprocal pairs only: the source point must also be the matched target point's
+    nearest source point (Pajdla and Van Gool 1995's reciprocal correspondence)."""
+
+    def __call__(self, corr, ctx):
+        if len(corr) == 0:
+            return np.zeros(0, dtype=bool)
+        tree = cKDTree(ctx.source)
+        _, back = tree.query(corr.target_points, k=1, workers=-1)
+        return back == corr.source_idx
+
+
+@REJECTORS.register('inconsistent_pairs')
+@dataclass(frozen=True)
+class InconsistentPairsRejector(_Checked):
+    """Pairs inconsistent with their neighbours (Dorai, Wang, Jain and Johnson 1998).
+
+    A rigid motion preserves distances, so for pairs (p_i, q_i) and (p_j, q_j) the
+    discrepancy ``| |p_i - p_j| - |q_i - q_j| |`` is small for correct pairs. Each pair is
+    compared with its ``k`` nearest pairs (in the source); it is rejected when the median
+    discrepancy exceeds ``tolerance`` times the median neighbour distance.
+    """
+
+    k: int = field(default=8, metadata={'doc': 'neighbouring pairs compared', 'range': (1, 64)})
+    tolerance: float = field(default=0.25, metadata={
+        'doc': 'allowed discrepancy relative to the neighbour distance', 'range': (0.0, None)})
+
+    def __call__(self, corr, ctx):
+        n = len(corr)
+        if n <= self.k:
+            return np.ones(n, dtype=bool)
+        p, q = corr.source_points, corr.target_points
+        dist, nb = cKDTree(p).query(p, k=self.k + 1, workers=-1)
+        nb = nb[:, 1:]
+        dp = dist[:, 1:]
+        dq = np.linalg.norm(q[:, None, :] - q[nb], axis=2)
+        disc = np.median(np.abs(dp - dq), axis=1)
+        return disc <= self.tolerance * np.maximum(np.median(dp, axis=1), 1e-12)
