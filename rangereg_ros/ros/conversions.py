@@ -1,0 +1,316 @@
+"""Duck-typed message <-> numpy conversions (rclpy messages and rosbags dataclasses alike).
+
+``sensor_msgs_py`` is not available here and asserts ``isinstance`` anyway; these functions
+read only the field names that rclpy and rosbags share (``fields``, ``point_step``,
+``row_step``, ``data`` ...), so the node and the offline tools decode clouds the same way.
+Every malformed message raises ``ValueError`` with a message that names the problem.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Dict, Optional, Sequence, Tuple
+
+import numpy as np
+
+# sensor_msgs/PointField datatypes -> numpy type codes
+POINTFIELD_DTYPES = {1: 'i1', 2: 'u1', 3: 'i2', 4: 'u2', 5: 'i4', 6: 'u4', 7: 'f4', 8: 'f8'}
+FLOAT32 = 7
+TIME_FIELDS = ('t', 'time', 'timestamp')
+_U32 = 2 ** 32 - 1
+
+
+@dataclass
+class CloudData:
+    """A decoded scan: finite points in the sensor frame and optional per-point times."""
+
+    points: np.ndarray                 # (N, 3) float64 [m], only finite rows
+    times: Optional[np.ndarray]        # (N,) seconds relative to the header stamp, or None
+    frame_id: str
+    stamp_s: float
+    num_raw: int                       # width * height (or ranges) before the finite filter
+    time_field: Optional[str] = None
+
+
+# --------------------------------------------------------------------------- stamps
+def stamp_to_sec(stamp: Any) -> float:
+    """builtin_interfaces/Time (``sec``, ``nanosec``) -> float seconds."""
+    return float(stamp.sec) + float(stamp.nanosec) * 1e-9
+
+
+def stamp_to_ns(stamp: Any) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def sec_to_stamp(t: float, stamp: Any = None) -> Any:
+    """Float seconds -> a Time message (filled in place when ``stamp`` is given)."""
+    if stamp is None:
+        from builtin_interfaces.msg import Time
+        stamp = Time()
+    ns = int(round(float(t) * 1e9))
+    stamp.sec = ns // 1_000_000_000
+    stamp.nanosec = ns % 1_000_000_000
+    return stamp
+
+
+# --------------------------------------------------------------------------- PointCloud2
+def _data_bytes(msg: Any) -> np.ndarray:
+    data = msg.data
+    if isinstance(data, np.ndarray):
+        return data.view(np.uint8).reshape(-1) if data.dtype.itemsize == 1 \
+            else np.ascontiguousarray(data).view(np.uint8).reshape(-1)
+    try:
+        return np.frombuffer(memoryview(data).cast('B'), dtype=np.uint8)
+    except TypeError:
+        try:
+            return np.asarray(data, dtype=np.uint8)
+        except (TypeError, ValueError, OverflowError):
+            raise ValueError(f'PointCloud2 data of type {type(data).__name__} is not bytes') \
+                from None
+
+
+def _field_table(msg: Any) -> Dict[str, Tuple[int, str, int]]:
+    """name -> (offset, numpy type code, count), validated against point_step."""
+    point_step = int(msg.point_step)
+    if point_step <= 0:
+        raise ValueError(f'PointCloud2 point_step is {point_step}; it must be positive')
+    table: Dict[str, Tuple[int, str, int]] = {}
+    for f in msg.fields:
+        name = str(f.name)
+        code = POINTFIELD_DTYPES.get(int(f.datatype))
+        count = int(f.count)
+        offset = int(f.offset)
+        if name in table:
+            raise ValueError(f'PointCloud2 field {name!r} appears twice')
+        if code is None:
+            table[name] = (offset, '', count)      # unknown type: only an error if used
+            continue
+        if count < 1:
+            count = 1 if count == 0 else count
+        if offset < 0 or count < 0:
+            raise ValueError(f'PointCloud2 field {name!r} has offset {offset} and count {count}')
+        size = np.dtype(code).itemsize * count
+        if offset + size > point_step:
+            raise ValueError(
+                f'PointCloud2 field {name!r} (offset {offset}, {size} bytes) does not fit in '
+                f'point_step {point_step}')
+        table[name] = (offset, code, count)
+    return table
+
+
+def cloud_fields(msg: Any, names: Sequence[str]) -> Dict[str, np.ndarray]:
+    """Decode the named fields of a PointCloud2 to (N,) arrays (first element if count > 1).
+
+    Handles any field order and padding, ``row_step > width * point_step`` (organised
+    clouds), big-endian data and every PointField datatype. Rows are ordered row-major.
+    """
+    table = _field_table(msg)
+    missing = [n for n in names if n not in table]
+    if missing:
+        have = ', '.join(table) or 'none'
+        raise ValueError(f'PointCloud2 has no field(s) {", ".join(missing)} (fields: {have})')
+    for n in names:
+        if not table[n][1]:
+            raise ValueError(f'PointCloud2 field {n!r} has unknown datatype '
+                             f'{[int(f.datatype) for f in msg.fields if f.name == n][0]}')
+    width, height = int(msg.width), int(msg.height)
+    point_step, row_step = int(msg.point_step), int(msg.row_step)
+    if width < 0 or height < 0:
+        raise ValueError(f'PointCloud2 has negative size {width}x{height}')
+    n = width * height
+    if n == 0:
+        return {name: np.zeros(0) for name in names}
+    if width * point_step > _U32 or n > _U32:
+        raise ValueError(f'PointCloud2 width*height = {width}*{height} overflows 32 bits')
+    if height > 1 and row_step < width * point_step:
+        raise ValueError(f'PointCloud2 row_step {row_step} is smaller than '
+                         f'width*point_step = {width * point_step}')
+    row_step = max(row_step, width * point_step)
+    need = row_step * (height - 1) + width * point_step
+    if need > _U32 * 4:
+        raise ValueError(f'PointCloud2 width*height = {width}*{height} with row_step '
+                         f'{row_step} overflows (needs {need} bytes)')
+    raw = _data_bytes(msg)
+    if raw.shape[0] < need:
+        raise ValueError(f'PointCloud2 data has {raw.shape[0]} bytes but the header '
+                         f'({width}x{height}, point_step {point_step}, row_step {row_step}) '
+                         f'needs {need}')
+    order = '>' if bool(msg.is_bigendian) else '<'
+    dtype = np.dtype({
+        'names': list(names),
+        'formats': [(order + table[nm][1], (table[nm][2],)) if table[nm][2] > 1
+                    else order + table[nm][1] for nm in names],
+        'offsets': [table[nm][0] for nm in names],
+        'itemsize': point_step})
+    if height == 1 or row_step == width * point_step:
+        arr = np.frombuffer(raw, dtype=dtype, count=n)
+    else:
+        rows = np.lib.stride_tricks.as_strided(
+            raw, shape=(height, width * point_step), strides=(row_step, 1))
+        arr = np.ascontiguousarray(rows).view(dtype).reshape(-1)
+    out = {}
+    for nm in names:
+        col = arr[nm]
+        if col.ndim > 1:
+            col = col[:, 0]
+        out[nm] = col
+    return out
+
+
+def cloud_field_names(msg: Any) -> Tuple[str, ...]:
+    return tuple(str(f.name) for f in msg.fields)
+
+
+def _times_to_relative_seconds(t: np.ndarray, stamp_s: float) -> np.ndarray:
+    """Per-point times -> seconds relative to the header stamp.
+
+    Integer fields are nanoseconds (Ouster ``t``); floating-point values above 1e6 are
+    absolute seconds (Hesai ``timestamp``) and have the stamp subtracted; other floats are
+    seconds relative to the stamp (Velodyne ``time``).
+    """
+    if t.dtype.kind in 'iu':
+        return t.astype(np.float64) * 1e-9
+    t = t.astype(np.float64)
+    finite = t[np.isfinite(t)]
+    if finite.size and np.median(np.abs(finite)) > 1e6:
+        return t - stamp_s
+    return t
+
+
+def cloud_to_points(msg: Any, with_times: bool = True) -> CloudData:
+    """Decode a PointCloud2 to finite (N, 3) float64 points and optional per-point times."""
+    stamp_s = stamp_to_sec(msg.header.stamp)
+    names = ['x', 'y', 'z']
+    table_names = cloud_field_names(msg)
+    tfield = next((n for n in TIME_FIELDS if n in table_names), None) if with_times else None
+    if tfield is not None:
+        names.append(tfield)
+    cols = cloud_fields(msg, names)
+    with np.errstate(invalid='ignore', over='ignore'):
+        pts = np.column_stack([cols['x'].astype(np.float64), cols['y'].astype(np.float64),
+                               cols['z'].astype(np.float64)]) if cols['x'].size \
+            else np.zeros((0, 3))
+    num_raw = int(pts.shape[0])
+    finite = np.isfinite(pts).all(axis=1)
+    times = None
+    if tfield is not None:
+        times = _times_to_relative_seconds(cols[tfield], stamp_s)
+        finite &= np.isfinite(times)
+        times = times[finite]
+    if not finite.all():
+        pts = pts[finite]
+    return CloudData(points=pts, times=times, frame_id=str(msg.header.frame_id),
+                     stamp_s=stamp_s, num_raw=num_raw, time_field=tfield)
+
+
+def make_cloud(fields: Dict[str, np.ndarray], header: Any = None, cls: Any = None,
+               field_cls: Any = None) -> Any:
+    """Build an unorganised float32 PointCloud2 from equally long columns (e.g. x, y, z)."""
+    if cls is None:
+        from sensor_msgs.msg import PointCloud2 as cls
+    if field_cls is None:
+        from sensor_msgs.msg import PointField as field_cls
+    names = list(fields)
+    n = int(np.asarray(fields[names[0]]).shape[0]) if names else 0
+    arr = np.empty((n, len(names)), dtype='<f4')
+    for i, name in enumerate(names):
+        col = np.asarray(fields[name]).reshape(-1)
+        if col.shape[0] != n:
+            raise ValueError(f'field {name!r} has {col.shape[0]} values, expected {n}')
+        arr[:, i] = col
+    msg = cls()
+    if header is not None:
+        msg.header = header
+    msg.height = 1
+    msg.width = n
+    msg.fields = [field_cls(name=name, offset=4 * i, datatype=FLOAT32, count=1)
+                  for i, name in enumerate(names)]
+    msg.is_bigendian = False
+    msg.point_step = 4 * len(names)
+    msg.row_step = msg.point_step * n
+    msg.is_dense = bool(np.isfinite(arr).all())
+    msg.data = arr.tobytes()
+    return msg
+
+
+def points_to_cloud(points: np.ndarray, header: Any = None, **extra: np.ndarray) -> Any:
+    """PointCloud2 with ``x, y, z`` and any extra float fields (e.g. residual, weight)."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    fields = {'x': pts[:, 0], 'y': pts[:, 1], 'z': pts[:, 2]}
+    fields.update(extra)
+    return make_cloud(fields, header)
+
+
+# --------------------------------------------------------------------------- LaserScan
+def scan_to_points(msg: Any, max_ranges: int = 1_000_000) -> CloudData:
+    """LaserScan -> (N, 3) points in the scan plane (z = 0), with per-beam times.
+
+    Beams outside ``[range_min, range_max]`` or not finite are dropped (REP 117). Times are
+    ``i * time_increment`` seconds after the header stamp.
+    """
+    ranges = np.asarray(msg.ranges, dtype=np.float64).reshape(-1)
+    n = ranges.shape[0]
+    if n > max_ranges:
+        raise ValueError(f'LaserScan has {n} ranges (more than {max_ranges})')
+    a0, inc = float(msg.angle_min), float(msg.angle_increment)
+    if not (np.isfinite(a0) and np.isfinite(inc)):
+        raise ValueError(f'LaserScan angle_min {a0} / angle_increment {inc} are not finite')
+    if n > 1 and inc == 0.0:
+        raise ValueError('LaserScan angle_increment is 0 with more than one range')
+    rmin, rmax = float(msg.range_min), float(msg.range_max)
+    angles = a0 + inc * np.arange(n)
+    with np.errstate(invalid='ignore'):
+        ok = np.isfinite(ranges) & (ranges >= rmin) & (ranges <= rmax)
+    r, ang = ranges[ok], angles[ok]
+    pts = np.column_stack([r * np.cos(ang), r * np.sin(ang), np.zeros(r.shape[0])])
+    tinc = float(msg.time_increment)
+    times = (np.arange(n)[ok] * tinc) if np.isfinite(tinc) and tinc != 0.0 else None
+    return CloudData(points=pts, times=times, frame_id=str(msg.header.frame_id),
+                     stamp_s=stamp_to_sec(msg.header.stamp), num_raw=n)
+
+
+# --------------------------------------------------------------------------- poses
+def matrix_to_quaternion(T: np.ndarray) -> np.ndarray:
+    """Rotation of a 4x4 (or 3x3) as a unit quaternion (x, y, z, w)."""
+    from scipy.spatial.transform import Rotation
+    return Rotation.from_matrix(np.asarray(T, dtype=float)[:3, :3]).as_quat()
+
+
+def matrix_to_pose(T: np.ndarray, pose: Any = None) -> Any:
+    """4x4 -> geometry_msgs/Pose (filled in place when ``pose`` is given)."""
+    if pose is None:
+        from geometry_msgs.msg import Pose
+        pose = Pose()
+    T = np.asarray(T, dtype=float)
+    q = matrix_to_quaternion(T)
+    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in T[:3, 3])
+    (pose.orientation.x, pose.orientation.y, pose.orientation.z,
+     pose.orientation.w) = (float(v) for v in q)
+    return pose
+
+
+def pose_to_matrix(pose: Any) -> np.ndarray:
+    """geometry_msgs/Pose -> 4x4 (the quaternion is normalised; ValueError if it is zero)."""
+    from scipy.spatial.transform import Rotation
+    q = np.array([pose.orientation.x, pose.orientation.y, pose.orientation.z,
+                  pose.orientation.w], dtype=float)
+    norm = np.linalg.norm(q)
+    if not np.isfinite(norm) or norm < 1e-9:
+        raise ValueError(f'pose orientation {q.tolist()} is not a valid quaternion')
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(q / norm).as_matrix()
+    T[:3, 3] = (pose.position.x, pose.position.y, pose.position.z)
+    if not np.isfinite(T).all():
+        raise ValueError('pose position is not finite')
+    return T
+
+
+def covariance_to_ros(cov: Optional[np.ndarray]) -> list:
+    """Core 6x6 covariance (rx ry rz tx ty tz) -> ROS row-major 36 (x y z rx ry rz)."""
+    if cov is None:
+        return [0.0] * 36
+    c = np.asarray(cov, dtype=float)
+    if c.shape != (6, 6) or not np.isfinite(c).all():
+        return [0.0] * 36
+    perm = [3, 4, 5, 0, 1, 2]
+    return [float(v) for v in c[np.ix_(perm, perm)].reshape(-1)]

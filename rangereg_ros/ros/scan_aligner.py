@@ -1,0 +1,618 @@
+"""The ``scan_aligner`` node: range scans in, sensor pose, odometry and residuals out.
+
+A thin rclpy layer over :class:`rangereg_ros.core.odometry.ScanPipeline` (the same code path
+as ``rangereg odometry``). Interface (relative names, remappable):
+
+- in: ``points`` (sensor_msgs/PointCloud2) or, with ``input: laser_scan``, ``scan``
+  (sensor_msgs/LaserScan); sensor-data QoS (``qos.reliability: reliable`` for reliable);
+  optional ``initial_guess.topic`` (nav_msgs/Odometry, e.g. wheel odometry);
+- out: ``~/pose`` (PoseStamped), ``~/odometry`` (Odometry with the core covariance),
+  ``~/path`` (Path, bounded), ``~/residual`` (Float64 inlier RMSE [m]), ``~/residuals``
+  (PointCloud2 x, y, z, residual, weight), ``/diagnostics``; with ``crosscheck.kiss_icp``
+  also ``~/crosscheck/pose`` and ``~/crosscheck/deviation``; with the nonrigid module
+  ``~/motion_field`` and ``~/motion_markers``;
+- services: ``~/reset``, ``~/save_map`` and (nonrigid module present) ``~/analyze_motion``,
+  all std_srvs/Trigger.
+
+Real time: the subscription callback only stores the newest message; one worker thread
+aligns it. A scan that arrives while another waits replaces it and is counted as skipped,
+so there is never a queue to fall behind on. For large clouds across processes, select the
+shipped Fast DDS profile: ``export FASTRTPS_DEFAULT_PROFILES_FILE=<prefix>/share/rangereg_ros/
+config/fastdds_large_clouds.xml``.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+import json
+import sys
+import threading
+import time
+from typing import Any, Dict, List, Optional
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Odometry, Path
+import numpy as np
+from rangereg_ros.core.config import ParamSpec
+from rangereg_ros.core.odometry import (guess_from_increment, KissIcpCrosscheck,
+                                        pose_from_xyzrpy, ScanPipeline, se3_log)
+from rangereg_ros.core.types import ConfigError, RegistrationError
+from rangereg_ros.ros import conversions
+from rangereg_ros.ros.parameters import (Configs, current_values, declare_all, declare_preset,
+                                         ParameterSchema)
+from rcl_interfaces.msg import SetParametersResult
+import rclpy
+from rclpy.node import Node
+from rclpy.qos import (HistoryPolicy, QoSProfile, qos_profile_sensor_data,
+                       ReliabilityPolicy)
+from rclpy.task import Future
+from sensor_msgs.msg import LaserScan, PointCloud2
+from std_msgs.msg import Float64
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import Marker, MarkerArray
+
+try:   # issue 5: nonrigid motion analysis (optional module of the core)
+    from rangereg_ros.core.nonrigid import analyze_motion
+except ImportError:   # pragma: no cover - depends on the checkout
+    analyze_motion = None
+
+NODE_NAME = 'scan_aligner'
+_OK, _WARN, _ERROR = 0, 1, 2   # DiagnosticStatus levels
+
+NODE_SPECS: List[ParamSpec] = [
+    ParamSpec('input', str, 'points', 'input message: points (sensor_msgs/PointCloud2 on '
+              'topic points) or laser_scan (sensor_msgs/LaserScan on topic scan)',
+              choices=('points', 'laser_scan')),
+    ParamSpec('odom_frame', str, 'odom', 'frame of the published poses'),
+    ParamSpec('sensor_frame', str, '', 'child frame used when a scan has an empty frame_id '
+              '(empty: sensor)'),
+    ParamSpec('qos.reliability', str, 'best_effort', 'input QoS reliability (sensor data QoS '
+              'is best_effort)', choices=('best_effort', 'reliable')),
+    ParamSpec('qos.depth', int, 5, 'input QoS history depth', range=(1, 1000)),
+    ParamSpec('max_input_points', int, 2000000, 'larger clouds are dropped',
+              range=(1, 100000000)),
+    ParamSpec('path.max_length', int, 5000, 'poses kept in ~/path', range=(1, 10000000)),
+    ParamSpec('save_map.path', str, 'rangereg_map.ply', 'PLY file written by ~/save_map'),
+    ParamSpec('initial_guess.topic', str, '', 'nav_msgs/Odometry topic (e.g. wheel odometry) '
+              'whose increments replace the motion prior; empty disables'),
+    ParamSpec('initial_guess.sensor_in_base', list, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+              'sensor pose in the odometry child frame: x y z [m] roll pitch yaw [rad]',
+              element_type=float),
+    ParamSpec('initial_guess.max_age', float, 0.5, 'odometry older than this at the scan '
+              'stamp is ignored [s]', range=(0.0, 3600.0)),
+    ParamSpec('diagnostics.period', float, 1.0, 'minimum seconds between /diagnostics '
+              'messages (0: every scan)', range=(0.0, 3600.0)),
+    ParamSpec('diagnostics.warn_rmse', float, 0.2, 'WARN above this inlier RMSE [m]',
+              range=(0.0, None)),
+    ParamSpec('diagnostics.error_rmse', float, 1.0, 'ERROR above this inlier RMSE [m]',
+              range=(0.0, None)),
+    ParamSpec('diagnostics.warn_fitness', float, 0.5, 'WARN below this inlier fraction',
+              range=(0.0, 1.0)),
+    ParamSpec('diagnostics.error_fitness', float, 0.2, 'ERROR below this inlier fraction',
+              range=(0.0, 1.0)),
+    ParamSpec('crosscheck.kiss_icp', bool, False, 'run kiss-icp on the same scans and publish '
+              '~/crosscheck/pose and ~/crosscheck/deviation'),
+    ParamSpec('crosscheck.threshold', float, 0.5, 'diagnostics WARN when kiss-icp and this '
+              'node disagree by more than this [m]', range=(0.0, None)),
+    ParamSpec('crosscheck.voxel_size', float, 0.0, 'kiss-icp voxel size [m] (0: kiss-icp '
+              'default, max_range / 100)', range=(0.0, 100.0)),
+]
+if analyze_motion is not None:
+    NODE_SPECS += [
+        ParamSpec('motion.reference', str, 'previous', '~/analyze_motion analyses the motion '
+                  'from the previous scan (previous) or the reference model (model) to the '
+                  'latest scan', choices=('previous', 'model')),
+        ParamSpec('motion.max_markers', int, 500, 'arrows in ~/motion_markers',
+                  range=(1, 100000)),
+    ]
+READ_ONLY = ('input', 'qos.reliability', 'qos.depth', 'initial_guess.topic')
+
+
+class ScanAligner(Node):
+    """Track a range sensor with the core ICP; see the module docstring for the interface."""
+
+    def __init__(self, node_name: str = NODE_NAME, **kwargs: Any) -> None:
+        super().__init__(node_name, **kwargs)
+        self._lock = threading.RLock()          # guards the pipeline and the trajectory
+        self._cv = threading.Condition()        # guards the pending-message slot
+        self._pending = None
+        self._busy = False
+        self._stop = False
+        self.stats: Dict[str, int] = {'received': 0, 'processed': 0, 'skipped': 0,
+                                      'dropped_invalid': 0, 'failed': 0}
+        self.last_drop_reason = ''
+        self.last_result = None
+        self._warned_frames = False
+        # -------------------------------------------------------------- parameters
+        preset = declare_preset(self)
+        self.schema = ParameterSchema(preset, NODE_SPECS)
+        for key in self.schema.unknown_preset_keys:
+            self.get_logger().warning(f'preset {preset}: key {key} is not a parameter; ignored')
+        values = declare_all(self, self.schema, READ_ONLY)
+        self.configs: Configs = self.schema.build(values)   # ConfigError stops start-up
+        self.pipeline = ScanPipeline(self.configs.registration, self.configs.pipeline)
+        self._crosscheck: Optional[KissIcpCrosscheck] = None
+        self._crosscheck_T = None
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._on_parameters_set)
+        n = self.configs.node
+        # -------------------------------------------------------------- interface
+        qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST, depth=int(n['qos.depth']),
+            reliability=ReliabilityPolicy.RELIABLE if n['qos.reliability'] == 'reliable'
+            else qos_profile_sensor_data.reliability,
+            durability=qos_profile_sensor_data.durability)
+        if n['input'] == 'laser_scan':
+            self._sub = self.create_subscription(LaserScan, 'scan', self._offer, qos)
+        else:
+            self._sub = self.create_subscription(PointCloud2, 'points', self._offer, qos)
+        self._pose_pub = self.create_publisher(PoseStamped, '~/pose', 10)
+        self._odom_pub = self.create_publisher(Odometry, '~/odometry', 10)
+        self._path_pub = self.create_publisher(Path, '~/path', 1)
+        self._rmse_pub = self.create_publisher(Float64, '~/residual', 10)
+        self._res_pub = self.create_publisher(PointCloud2, '~/residuals', 1)
+        self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self._cc_pose_pub = self.create_publisher(PoseStamped, '~/crosscheck/pose', 10)
+        self._cc_dev_pub = self.create_publisher(Float64, '~/crosscheck/deviation', 10)
+        self._path: deque = deque(maxlen=int(n['path.max_length']))
+        self.create_service(Trigger, '~/reset', self._on_reset)
+        self.create_service(Trigger, '~/save_map', self._on_save_map)
+        self._odom_buf: deque = deque(maxlen=400)
+        self._odom_at_last_scan = None
+        if n['initial_guess.topic']:
+            self.create_subscription(Odometry, n['initial_guess.topic'], self._on_odom, 50)
+        self._diag_last = 0.0
+        self._diag_level = _OK
+        self._last_error = ''
+        self._crosscheck_dev = None
+        # motion analysis (issue 5)
+        self._prev_scan_odom: Optional[np.ndarray] = None
+        self._last_scan_odom: Optional[np.ndarray] = None
+        self._motion_busy = False
+        if analyze_motion is not None:
+            self._field_pub = self.create_publisher(PointCloud2, '~/motion_field', 1)
+            self._marker_pub = self.create_publisher(MarkerArray, '~/motion_markers', 1)
+            self.create_service(Trigger, '~/analyze_motion', self._on_analyze_motion)
+        self._worker = threading.Thread(target=self._work, name='scan_aligner_worker',
+                                        daemon=True)
+        self._worker.start()
+        self.get_logger().info(
+            f'aligning {"scan" if n["input"] == "laser_scan" else "points"} to '
+            f'{self.configs.pipeline.reference} with {self.configs.registration!r}')
+
+    # ------------------------------------------------------------------ parameters
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        values = current_values(self, self.schema)
+        for p in params:
+            if p.name == 'preset':
+                return SetParametersResult(successful=False, reason='preset is read-only')
+            if p.name in values:
+                values[p.name] = [] if p.type_ == p.Type.NOT_SET else p.value
+        try:
+            self._candidate = self.schema.build(values)
+            if self._candidate.pipeline.reference == 'model' and (
+                    self._candidate.pipeline.model_path != self.configs.pipeline.model_path
+                    or self.configs.pipeline.reference != 'model'):
+                from rangereg_ros.core.odometry import load_model
+                self._candidate_model = load_model(self._candidate.pipeline.model_path)
+            else:
+                self._candidate_model = None
+        except (ConfigError, ValueError, OSError) as err:
+            return SetParametersResult(successful=False, reason=str(err))
+        return SetParametersResult(successful=True)
+
+    def _on_parameters_set(self, params) -> None:
+        cand = getattr(self, '_candidate', None)
+        if cand is None:
+            return
+        with self._lock:
+            old = self.configs
+            self.configs = cand
+            if self._candidate_model is not None:
+                self.pipeline._model = self._candidate_model
+            if cand.registration is not old.registration or cand.pipeline != old.pipeline:
+                if self.pipeline.reconfigure(cand.registration, cand.pipeline):
+                    self._reset_trajectory()
+                    self.get_logger().info('reference changed: tracking restarted')
+            if self._path.maxlen != int(cand.node['path.max_length']):
+                self._path = deque(self._path, maxlen=int(cand.node['path.max_length']))
+            if not cand.node['crosscheck.kiss_icp']:
+                self._crosscheck = None
+        self._candidate = None
+
+    # ------------------------------------------------------------------ input
+    def _offer(self, msg) -> None:
+        """Subscription callback: keep only the newest message for the worker."""
+        with self._cv:
+            self.stats['received'] += 1
+            if self._pending is not None:
+                self.stats['skipped'] += 1
+            self._pending = msg
+            self._cv.notify()
+
+    def _work(self) -> None:
+        while True:
+            with self._cv:
+                while self._pending is None and not self._stop:
+                    self._cv.wait()
+                if self._stop:
+                    return
+                msg, self._pending = self._pending, None
+                self._busy = True
+            try:
+                self._handle(msg)
+            except Exception as err:   # never let the worker die on one message
+                self._drop(f'unexpected error on a scan: {type(err).__name__}: {err}',
+                           'failed')
+            finally:
+                with self._cv:
+                    self._busy = False
+                    self._cv.notify_all()
+
+    def wait_idle(self, timeout: float = 5.0) -> bool:
+        """Block until no message is pending or being processed (tests, benchmarks)."""
+        deadline = time.monotonic() + timeout
+        with self._cv:
+            while self._pending is not None or self._busy:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cv.wait(left)
+        return True
+
+    def _drop(self, reason: str, counter: str = 'dropped_invalid') -> None:
+        self.stats[counter] += 1
+        self.last_drop_reason = reason
+        self._last_error = reason
+        self.get_logger().warning(f'scan dropped: {reason}', throttle_duration_sec=5.0)
+
+    def _decode(self, msg) -> conversions.CloudData:
+        if isinstance(msg, LaserScan):
+            return conversions.scan_to_points(msg)
+        return conversions.cloud_to_points(msg, with_times=self.configs.pipeline.deskew)
+
+    def _on_odom(self, msg: Odometry) -> None:
+        try:
+            T = conversions.pose_to_matrix(msg.pose.pose)
+        except ValueError:
+            return
+        self._odom_buf.append((conversions.stamp_to_sec(msg.header.stamp), T))
+
+    def _odom_at(self, stamp: float):
+        """Latest wheel-odometry pose at or before ``stamp`` (within max_age)."""
+        best = None
+        for t, T in list(self._odom_buf):
+            if t <= stamp + 1e-6 and (best is None or t > best[0]):
+                best = (t, T)
+        if best is None or stamp - best[0] > self.configs.node['initial_guess.max_age']:
+            return None
+        return best[1]
+
+    def _handle(self, msg) -> None:
+        n = self.configs.node
+        t_start = time.perf_counter()
+        kind = 'LaserScan' if isinstance(msg, LaserScan) else 'PointCloud2'
+        try:
+            if kind == 'LaserScan':
+                w, h = len(msg.ranges), 1
+            else:
+                w, h = int(msg.width), int(msg.height)
+            if w * h > n['max_input_points']:
+                raise ValueError(f'{w * h} points exceed max_input_points '
+                                 f'{n["max_input_points"]}')
+            data = self._decode(msg)
+        except (ValueError, TypeError, AttributeError) as err:
+            self._drop(f'malformed {kind}: {err}')
+            return
+        frame = data.frame_id
+        if not frame:
+            frame = n['sensor_frame'] or 'sensor'
+            if not self._warned_frames:
+                self._warned_frames = True
+                self.get_logger().warning(f'{kind} has an empty frame_id; using {frame!r}')
+        with self._lock:
+            odom_now = self._odom_at(data.stamp_s) if n['initial_guess.topic'] else None
+            guess = None
+            if odom_now is not None and self._odom_at_last_scan is not None \
+                    and self.pipeline.initialized:
+                guess = guess_from_increment(
+                    self.pipeline.pose, self._odom_at_last_scan, odom_now,
+                    pose_from_xyzrpy(n['initial_guess.sensor_in_base']))
+            try:
+                res = self.pipeline.process(data.points, data.stamp_s, times=data.times,
+                                            guess_T_odom_sensor=guess)
+            except ValueError as err:
+                self._drop(f'{kind} at {data.stamp_s:.3f} s: {err}')
+                return
+            except RegistrationError as err:
+                self._drop(f'alignment failed at {data.stamp_s:.3f} s: {err}', 'failed')
+                self._publish_diagnostics(None, force=True)
+                return
+            if odom_now is not None:
+                self._odom_at_last_scan = odom_now
+            self.stats['processed'] += 1
+            self.last_result = res
+            self._last_error = ''
+            self._prev_scan_odom = self._last_scan_odom
+            self._last_scan_odom = _transform(res.T_odom_sensor, res.points)
+            cc = None
+            if n['crosscheck.kiss_icp']:
+                cc = self._run_crosscheck(res, data.times)
+        self._publish(msg.header, frame, res, cc, time.perf_counter() - t_start)
+
+    def _run_crosscheck(self, res, times):
+        n, p = self.configs.node, self.configs.pipeline
+        try:
+            if self._crosscheck is None:
+                self._crosscheck = KissIcpCrosscheck(
+                    max_range=p.max_range, min_range=p.min_range,
+                    voxel_size=n['crosscheck.voxel_size'] or None,
+                    deskew=p.deskew and times is not None)
+            T, dt, _ = self._crosscheck.update(res.points, res.T_odom_sensor,
+                                               times if p.deskew else None)
+        except (ConfigError, RuntimeError, ValueError) as err:
+            self._last_error = f'crosscheck: {err}'
+            return None
+        self._crosscheck_dev = dt
+        return T, dt
+
+    # ------------------------------------------------------------------ output
+    def _publish(self, in_header, frame: str, res, cc, elapsed: float) -> None:
+        n = self.configs.node
+        odom_frame = n['odom_frame']
+        ps = PoseStamped()
+        ps.header.stamp = in_header.stamp
+        ps.header.frame_id = odom_frame
+        conversions.matrix_to_pose(res.T_odom_sensor, ps.pose)
+        self._pose_pub.publish(ps)
+        od = Odometry()
+        od.header = ps.header
+        od.child_frame_id = frame
+        od.pose.pose = ps.pose
+        reg = res.registration
+        if reg is not None:
+            od.pose.covariance = conversions.covariance_to_ros(reg.covariance)
+        if self.pipeline.delta_dt > 0 and not res.first:
+            xi = se3_log(self.pipeline.delta) / self.pipeline.delta_dt
+            (od.twist.twist.angular.x, od.twist.twist.angular.y,
+             od.twist.twist.angular.z) = (float(v) for v in xi[:3])
+            (od.twist.twist.linear.x, od.twist.twist.linear.y,
+             od.twist.twist.linear.z) = (float(v) for v in xi[3:])
+        self._odom_pub.publish(od)
+        with self._lock:
+            self._path.append(ps)
+            path = Path()
+            path.header = ps.header
+            path.poses = list(self._path)
+        self._path_pub.publish(path)
+        self._rmse_pub.publish(Float64(data=float(res.rmse)))
+        if True:
+            rc = res.residual_cloud()
+            hdr = type(in_header)()
+            hdr.stamp = in_header.stamp
+            hdr.frame_id = odom_frame
+            self._res_pub.publish(conversions.points_to_cloud(
+                rc[:, :3], hdr, residual=rc[:, 3], weight=rc[:, 4]))
+        if cc is not None:
+            cps = PoseStamped()
+            cps.header = ps.header
+            conversions.matrix_to_pose(cc[0], cps.pose)
+            self._cc_pose_pub.publish(cps)
+            self._cc_dev_pub.publish(Float64(data=float(cc[1])))
+        self._last_elapsed = elapsed
+        self._publish_diagnostics(res)
+
+    def _publish_diagnostics(self, res, force: bool = False) -> None:
+        n = self.configs.node
+        now = time.monotonic()
+        status = DiagnosticStatus()
+        status.name = f'{self.get_name()}: scan alignment'
+        status.hardware_id = self.get_fully_qualified_name()
+        level, reasons = _OK, []
+        values: Dict[str, Any] = dict(self.stats)
+        reg = res.registration if res is not None else None
+        if res is None:
+            level = _ERROR
+            reasons.append(self._last_error or 'no scan aligned')
+        elif reg is not None:
+            values.update({
+                'rmse_m': reg.rmse, 'fitness': reg.fitness, 'iterations': reg.iterations,
+                'converged': reg.converged, 'correspondences': reg.num_correspondences,
+                'condition_number': reg.degeneracy.condition_number,
+                'degenerate': reg.degeneracy.degenerate,
+                'processing_time_ms': 1e3 * getattr(self, '_last_elapsed', 0.0),
+                'register_time_ms': 1e3 * res.timing['register'],
+                'map_points': len(self.pipeline.map)})
+            if reg.rmse > n['diagnostics.error_rmse'] \
+                    or reg.fitness < n['diagnostics.error_fitness']:
+                level = _ERROR
+                reasons.append(f'poor alignment (rmse {reg.rmse:.3f} m, fitness '
+                               f'{reg.fitness:.2f})')
+            elif reg.rmse > n['diagnostics.warn_rmse'] \
+                    or reg.fitness < n['diagnostics.warn_fitness']:
+                level = _WARN
+                reasons.append(f'weak alignment (rmse {reg.rmse:.3f} m, fitness '
+                               f'{reg.fitness:.2f})')
+            if not reg.converged:
+                level = max(level, _WARN)
+                reasons.append(f'not converged in {reg.iterations} iterations')
+            if reg.degeneracy.degenerate:
+                level = max(level, _WARN)
+                reasons.append(f'degenerate geometry (condition number '
+                               f'{reg.degeneracy.condition_number:.3g})')
+        else:
+            reasons.append('first scan: tracking started')
+        if self._crosscheck_dev is not None and n['crosscheck.kiss_icp']:
+            values['crosscheck_deviation_m'] = self._crosscheck_dev
+            if self._crosscheck_dev > n['crosscheck.threshold']:
+                level = max(level, _WARN)
+                reasons.append(f'kiss-icp disagrees by {self._crosscheck_dev:.3f} m')
+        if not force and level == self._diag_level \
+                and now - self._diag_last < n['diagnostics.period']:
+            return
+        self._diag_last, self._diag_level = now, level
+        status.level = bytes([level]) if isinstance(status.level, bytes) else level
+        status.message = '; '.join(reasons) if reasons else 'ok'
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        arr.status = [status]
+        self._diag_pub.publish(arr)
+
+    # ------------------------------------------------------------------ services
+    def _reset_trajectory(self) -> None:
+        self._path.clear()
+        self._odom_at_last_scan = None
+        self._prev_scan_odom = self._last_scan_odom = None
+        self.last_result = None
+        if self._crosscheck is not None:
+            self._crosscheck.reset()
+        self._crosscheck_dev = None
+
+    def _on_reset(self, request, response):
+        with self._lock:
+            self.pipeline.reset()
+            self._reset_trajectory()
+        response.success = True
+        response.message = 'tracking reset; the next scan starts at initial_pose'
+        return response
+
+    def _on_save_map(self, request, response):
+        path = self.configs.node['save_map.path']
+        with self._lock:
+            try:
+                count = self.pipeline.save_map(path)
+            except (ValueError, OSError) as err:
+                response.success = False
+                response.message = f'cannot save the map to {path}: {err}'
+                return response
+        response.success = True
+        response.message = f'wrote {count} points to {path}'
+        return response
+
+    async def _on_analyze_motion(self, request, response):
+        """Analyse the nonrigid motion off the executor thread (issue 5)."""
+        with self._lock:
+            if self._motion_busy:
+                response.success = False
+                response.message = 'an analysis is already running'
+                return response
+            after = self._last_scan_odom
+            if self.configs.node['motion.reference'] == 'model':
+                if self.configs.pipeline.reference != 'model':
+                    response.success = False
+                    response.message = 'motion.reference is model but reference is not model'
+                    return response
+                before = self.pipeline.map_points()
+            else:
+                before = self._prev_scan_odom
+            if before is None or after is None or len(before) < 10 or len(after) < 10:
+                response.success = False
+                response.message = ('not enough data: ~/analyze_motion needs two aligned '
+                                    'scans (or the model and one scan)')
+                return response
+            self._motion_busy = True
+            stamp = self.get_clock().now().to_msg()
+            cfg = self.configs.motion
+        # the analysis runs in its own thread; the coroutine yields to the executor until the
+        # future completes (its done callback wakes the executor), so neither the executor nor
+        # the scan worker waits on it
+        future = Future(executor=self.executor)
+        future.add_done_callback(lambda _: None)
+
+        def run() -> None:
+            try:
+                future.set_result(analyze_motion(before, after, cfg))
+            except Exception as err:   # reported in the response
+                future.set_result(err)
+
+        threading.Thread(target=run, name='analyze_motion', daemon=True).start()
+        try:
+            result = await future
+        finally:
+            self._motion_busy = False
+        if isinstance(result, Exception):
+            response.success = False
+            response.message = f'analysis failed: {type(result).__name__}: {result}'
+            return response
+        self._publish_motion(result, stamp)
+        response.success = True
+        response.message = json.dumps(result.summary())
+        return response
+
+    def _publish_motion(self, result, stamp) -> None:
+        frame = self.configs.node['odom_frame']
+        fields = result.fields()
+        cloud = conversions.make_cloud(fields)
+        cloud.header.stamp = stamp
+        cloud.header.frame_id = frame
+        self._field_pub.publish(cloud)
+        markers = MarkerArray()
+        clear = Marker()
+        clear.action = Marker.DELETEALL
+        markers.markers.append(clear)
+        n = result.points.shape[0]
+        step = max(1, n // int(self.configs.node['motion.max_markers']))
+        mag = result.magnitude
+        scale = float(mag.max()) if mag.size and mag.max() > 0 else 1.0
+        from geometry_msgs.msg import Point
+        for i, idx in enumerate(range(0, n, step)):
+            m = Marker()
+            m.header.stamp = stamp
+            m.header.frame_id = frame
+            m.ns = 'motion'
+            m.id = i
+            m.type = Marker.ARROW
+            m.action = Marker.ADD
+            p0, d = result.points[idx], result.displacement[idx]
+            m.points = [Point(x=float(p0[0]), y=float(p0[1]), z=float(p0[2])),
+                        Point(x=float(p0[0] + d[0]), y=float(p0[1] + d[1]),
+                              z=float(p0[2] + d[2]))]
+            m.scale.x, m.scale.y, m.scale.z = 0.2 * scale / 10, 0.4 * scale / 10, 0.0
+            m.color.r = float(mag[idx] / scale)
+            m.color.b = 1.0 - m.color.r
+            m.color.a = 1.0
+            m.pose.orientation.w = 1.0
+            markers.markers.append(m)
+        self._marker_pub.publish(markers)
+
+    def destroy_node(self) -> None:
+        with self._cv:
+            self._stop = True
+            self._cv.notify_all()
+        if self._worker.is_alive() and threading.current_thread() is not self._worker:
+            self._worker.join(timeout=10.0)
+        super().destroy_node()
+
+
+def _transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+def main(args: Optional[List[str]] = None) -> int:
+    """Entry point (``ros2 run rangereg_ros scan_aligner``)."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        try:
+            node = ScanAligner()
+        except (ConfigError, ValueError, OSError) as err:
+            print(f'scan_aligner: error: {err}', file=sys.stderr)
+            return 2
+        from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+        executor = MultiThreadedExecutor(num_threads=2)
+        executor.add_node(node)
+        try:
+            executor.spin()
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
