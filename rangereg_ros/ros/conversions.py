@@ -164,16 +164,19 @@ def cloud_field_names(msg: Any) -> Tuple[str, ...]:
 def _times_to_relative_seconds(t: np.ndarray, stamp_s: float) -> np.ndarray:
     """Per-point times -> seconds relative to the header stamp.
 
-    Integer fields are nanoseconds (Ouster ``t``); floating-point values above 1e6 are
-    absolute seconds (Hesai ``timestamp``) and have the stamp subtracted; other floats are
-    seconds relative to the stamp (Velodyne ``time``).
+    Integer fields are nanoseconds (Ouster ``t``). Floating-point values are seconds: absolute
+    (Hesai ``timestamp``: the stamp is subtracted) when they lie nearer the stamp than zero
+    and more than a second from zero (no sweep lasts a second), else relative to the stamp
+    (Velodyne ``time``).
     """
     if t.dtype.kind in 'iu':
         return t.astype(np.float64) * 1e-9
     t = t.astype(np.float64)
     finite = t[np.isfinite(t)]
-    if finite.size and np.median(np.abs(finite)) > 1e6:
-        return t - stamp_s
+    if finite.size:
+        med = float(np.median(finite))
+        if abs(med) > 1.0 and abs(med - stamp_s) < abs(med):
+            return t - stamp_s
     return t
 
 

@@ -387,13 +387,12 @@ class ScanAligner(Node):
             path.poses = list(self._path)
         self._path_pub.publish(path)
         self._rmse_pub.publish(Float64(data=float(res.rmse)))
-        if True:
-            rc = res.residual_cloud()
-            hdr = type(in_header)()
-            hdr.stamp = in_header.stamp
-            hdr.frame_id = odom_frame
-            self._res_pub.publish(conversions.points_to_cloud(
-                rc[:, :3], hdr, residual=rc[:, 3], weight=rc[:, 4]))
+        rc = res.residual_cloud()
+        hdr = type(in_header)()
+        hdr.stamp = in_header.stamp
+        hdr.frame_id = odom_frame
+        self._res_pub.publish(conversions.points_to_cloud(
+            rc[:, :3], hdr, residual=rc[:, 3], weight=rc[:, 4]))
         if cc is not None:
             cps = PoseStamped()
             cps.header = ps.header
