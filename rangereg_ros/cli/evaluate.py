@@ -1,0 +1,104 @@
+"""``rangereg evaluate EST GT``: ATE, RPE and KITTI drift of a trajectory against ground truth."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+from rangereg_ros.core.trajectory import Evaluation, evaluate, read_trajectory
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        'evaluate', help='ATE, RPE and drift of an estimated trajectory vs ground truth',
+        description='Compare an estimated trajectory with ground truth (TUM or KITTI files): '
+        'ATE after SE(3) alignment and without, RPE per frame and per metre, KITTI drift.')
+    p.add_argument('est', metavar='EST', help='estimated trajectory (TUM or KITTI)')
+    p.add_argument('gt', metavar='GT', help='ground-truth trajectory (TUM or KITTI)')
+    p.add_argument('--format', choices=('tum', 'kitti'), default=None,
+                   help='file format of both files (default: by column count)')
+    p.add_argument('--max-diff', type=float, default=0.02,
+                   help='maximum stamp difference for association [s] (default 0.02)')
+    p.add_argument('--delta', type=float, default=1.0,
+                   help='distance for the per-metre RPE [m] (default 1.0)')
+    p.add_argument('--json', action='store_true', help='print one JSON object')
+    p.add_argument('--plot', metavar='FILE.png', help='write a plot of both trajectories and '
+                   'the error over time')
+    return p
+
+
+def format_table(ev: Evaluation, name: str = '') -> str:
+    d = ev.drift
+    lines = [
+        f'{name or "estimate"}: {ev.num_matched} of {ev.num_estimate} poses matched '
+        f'({ev.num_ground_truth} in ground truth), path {ev.length_m:.2f} m',
+        f'  ATE aligned     rmse {ev.ate_aligned["rmse"]:.4f} m   mean '
+        f'{ev.ate_aligned["mean"]:.4f}   max {ev.ate_aligned["max"]:.4f}',
+        f'  ATE unaligned   rmse {ev.ate_unaligned["rmse"]:.4f} m   mean '
+        f'{ev.ate_unaligned["mean"]:.4f}   max {ev.ate_unaligned["max"]:.4f}',
+        f'  RPE per frame   rmse {ev.rpe_frame_translation["rmse"]:.4f} m   '
+        f'{ev.rpe_frame_rotation_deg["rmse"]:.4f} deg',
+        f'  RPE per {ev.rpe_delta_m:g} m    mean {ev.rpe_metre_translation_pct["mean"]:.3f} %   '
+        f'{ev.rpe_metre_rotation_deg_per_m["mean"]:.4f} deg/m',
+        f'  drift           {d["translation_pct"]:.3f} %   '
+        f'{d["rotation_deg_per_100m"]:.3f} deg/100 m   ({d["segments"]} segments; '
+        f'{d["note"]})',
+    ]
+    return '\n'.join(lines)
+
+
+def plot(path: str, evaluations, labels) -> None:
+    """Top view of the ground truth and the aligned estimates, and the error over time."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(12, 5))
+    gt = evaluations[0].gt
+    ax0.plot(gt[:, 0, 3], gt[:, 1, 3], 'k-', lw=2, label='ground truth')
+    for ev, lab in zip(evaluations, labels):
+        p = ev.est_aligned
+        ax0.plot(p[:, 0, 3], p[:, 1, 3], '-', lw=1, label=f'{lab} (aligned)')
+        t = ev.stamps - ev.stamps[0]
+        ax1.plot(t, ev.errors_aligned, '-', label=f'{lab} aligned')
+        ax1.plot(t, ev.errors_unaligned, '--', label=f'{lab} unaligned')
+    ax0.set_xlabel('x [m]')
+    ax0.set_ylabel('y [m]')
+    ax0.set_aspect('equal', adjustable='datalim')
+    ax0.legend()
+    ax0.set_title('trajectories (top view)')
+    ax1.set_xlabel('time [s]')
+    ax1.set_ylabel('position error [m]')
+    ax1.set_title('absolute error over time')
+    ax1.legend()
+    ax1.grid(True, alpha=0.3)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _clean(obj):
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_clean(v) for v in obj]
+    return obj
+
+
+def run(args) -> int:
+    est = read_trajectory(args.est, args.format)
+    gt = read_trajectory(args.gt, args.format)
+    ev = evaluate(est, gt, max_diff=args.max_diff, rpe_delta_m=args.delta)
+    if args.plot:
+        plot(args.plot, [ev], [Path(args.est).stem])
+    if args.json:
+        print(json.dumps(_clean(ev.to_dict())))
+    else:
+        print(format_table(ev, Path(args.est).name))
+        if args.plot:
+            print(f'plot written to {args.plot}')
+    return 0
