@@ -125,6 +125,8 @@ def estimate_features(points: Points, k: int = 15, tree: Optional[cKDTree] = Non
     if tree is None:
         tree = cKDTree(points)
     _, idx = tree.query(points, k=k, workers=workers)
+    if np.ptp(points[:, 2]) == 0.0:
+        return _planar_features(points, idx, viewpoint)
     nb = points[idx]                                   # (N, k, 3)
     mean = nb.mean(axis=1, keepdims=True)
     d = nb - mean
@@ -135,6 +137,32 @@ def estimate_features(points: Points, k: int = 15, tree: Optional[cKDTree] = Non
     vp = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=float)
     flip = np.einsum('ij,ij->i', normals, vp - points) < 0
     normals[flip] *= -1
+    total = evals.sum(axis=1)
+    curvature = np.where(total > 0, evals[:, 0] / np.maximum(total, 1e-300), 0.0)
+    return LocalFeatures(normals, curvature, cov, evals, evecs)
+
+
+def _planar_features(points: Points, idx, viewpoint) -> LocalFeatures:
+    """Features of 2-D scans (all z equal): normals stay in the xy plane."""
+    nb = points[idx][:, :, :2]
+    d = nb - nb.mean(axis=1, keepdims=True)
+    cov2 = np.matmul(d.transpose(0, 2, 1), d) / idx.shape[1]
+    evals2, evecs2 = np.linalg.eigh(cov2)
+    n = points.shape[0]
+    normals = np.zeros((n, 3))
+    normals[:, :2] = evecs2[:, :, 0]
+    vp = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=float)
+    flip = np.einsum('ij,ij->i', normals, vp - points) < 0
+    normals[flip] *= -1
+    evecs = np.zeros((n, 3, 3))
+    evecs[:, :2, 0] = normals[:, :2]
+    evecs[:, :2, 1] = evecs2[:, :, 1]
+    evecs[:, 2, 2] = 1.0
+    evals = np.zeros((n, 3))
+    evals[:, 0] = np.clip(evals2[:, 0], 0, None)
+    evals[:, 1] = np.clip(evals2[:, 1], 0, None)
+    cov = np.zeros((n, 3, 3))
+    cov[:, :2, :2] = cov2
     total = evals.sum(axis=1)
     curvature = np.where(total > 0, evals[:, 0] / np.maximum(total, 1e-300), 0.0)
     return LocalFeatures(normals, curvature, cov, evals, evecs)
@@ -171,3 +199,37 @@ def voxel_downsample(points: Points, voxel_size: float) -> np.ndarray:
     o2 = np.lexsort((d2, group))
     first = np.r_[True, group[o2][1:] != group[o2][:-1]]
     return np.sort(order[o2[first]])
+
+
+def voxel_count(points: Points, voxel_size: float) -> int:
+    """Number of occupied voxels of edge ``voxel_size``."""
+    keys = np.floor(points / voxel_size).astype(np.int64)
+    keys -= keys.min(axis=0)
+    ext = keys.max(axis=0) + 1
+    if float(ext[0]) * float(ext[1]) * float(ext[2]) >= 2.0**62:
+        return int(np.unique(keys, axis=0).shape[0])
+    return int(np.unique(keys[:, 0] + ext[0] * (keys[:, 1] + ext[1] * keys[:, 2])).shape[0])
+
+
+def voxel_size_for_count(points: Points, target: int) -> float:
+    """Voxel edge giving about ``target`` occupied voxels.
+
+    Samples of a surface occupy ``N(v) ~ A / v^2`` voxels, so two secant steps on
+    ``log N`` against ``log v`` from a bounding-box guess land close to the target.
+    """
+    n = points.shape[0]
+    if n <= target or n < 2:
+        return 0.0
+    ext = points.max(axis=0) - points.min(axis=0)
+    v = max(float(np.linalg.norm(ext)) / np.sqrt(target), 1e-9)
+    slope = -2.0
+    c = voxel_count(points, v)
+    for _ in range(4):
+        if abs(np.log(c / target)) < 0.1:
+            break
+        v_new = v * np.exp(np.log(target / c) / slope)
+        c_new = voxel_count(points, v_new)
+        if c_new != c and v_new != v:
+            slope = float(np.clip(np.log(c_new / c) / np.log(v_new / v), -3.0, -0.5))
+        v, c = v_new, c_new
+    return v

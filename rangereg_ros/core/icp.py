@@ -17,7 +17,7 @@ from scipy.spatial import cKDTree
 
 from .config import load_config, RegistrationConfig
 from .geometry import (estimate_features, project_planar, regularized_covariances,
-                       rotate_vectors, rotation_angle, transform_points)
+                       rotate_vectors, rotation_angle, transform_points, voxel_size_for_count)
 from .matching import MATCHERS, PreparedTarget
 from .metrics import METRICS, PLANAR_IDX
 from .rejection import RejectionContext
@@ -93,10 +93,12 @@ class RegistrationResult:
 class PreparedTargets:
     """A target prepared for every schedule level (reusable across registrations)."""
 
-    def __init__(self, levels: List[PreparedTarget], scales, time_s: float) -> None:
+    def __init__(self, levels: List[PreparedTarget], scales, time_s: float,
+                 resolution: float) -> None:
         self.levels = levels
         self.scales = tuple(scales)
         self.time_s = time_s
+        self.resolution = resolution
 
 
 class Registration:
@@ -112,8 +114,19 @@ class Registration:
         self.metric = METRICS.create(c.metric)
         self.solver = SOLVERS.create(c.solver)
         self.planar = c.dof == 'planar'
-        gates = [r.max_distance for r in self.rejectors if r.name == 'max_distance']
-        self.max_distance = min(gates) if gates else np.inf
+        self._gates = [r for r in self.rejectors if r.name == 'max_distance']
+
+    def gate(self, resolution: float, scale: float) -> float:
+        """Largest pair distance searched at a level (the tightest max_distance gate)."""
+        return min((r.gate(resolution, scale) for r in self._gates), default=np.inf)
+
+    def resolution(self, points) -> float:
+        """The registration's length scale [m]: the voxel edge (given or automatic)."""
+        explicit = getattr(self.sampler, 'voxel_size', 0.0)
+        if explicit:
+            return float(explicit)
+        target = getattr(self.sampler, 'target_points', 8000)
+        return voxel_size_for_count(points, target) or _spacing(points)
 
     def __repr__(self) -> str:
         return f'Registration({self.config!r})'
@@ -144,13 +157,14 @@ class Registration:
         if len(target_pts) == 0:
             raise RegistrationError('the target has no finite points')
         f = c.features
+        res = self.resolution(target_pts)
         levels = []
         for s in c.schedule.scales:
             if c.sampling_apply_to in ('target', 'both') and model is None:
                 tn = normals
                 if getattr(self.sampler, 'needs_normals', False) and tn is None:
                     tn = estimate_features(target_pts, f.k_neighbors).normals
-                idx = self.sampler(target_pts, tn, s)
+                idx = self.sampler(target_pts, tn, s, res)
             else:
                 idx = np.arange(len(target_pts))
             levels.append(PreparedTarget(
@@ -158,7 +172,7 @@ class Registration:
                 organized_shape=organized_shape if len(idx) == len(target_pts) else None,
                 viewpoint=np.array([f.viewpoint_x, f.viewpoint_y, f.viewpoint_z]),
                 normals=None if normals is None else normals[idx]))
-        return PreparedTargets(levels, c.schedule.scales, time.perf_counter() - t0)
+        return PreparedTargets(levels, c.schedule.scales, time.perf_counter() - t0, res)
 
     # ------------------------------------------------------------------ register
     def register(self, source: Any, target: Any,
@@ -190,12 +204,13 @@ class Registration:
         total_iter = 0
         last = None
         for level, (scale, tgt) in enumerate(zip(targets.scales, targets.levels)):
-            pts, nrm, cov, curv, rows = self._prepare_source(src, source_normals, scale)
-            gate = self.max_distance * scale
+            res = targets.resolution
+            pts, nrm, cov, curv, rows = self._prepare_source(src, source_normals, scale, res)
+            gate = self.gate(res, scale)
             converged = False
             prev_cost = None
             for it in range(c.convergence.max_iterations):
-                corr, w = self._pairs(T, pts, nrm, cov, curv, tgt, gate, scale)
+                corr, w = self._pairs(T, pts, nrm, cov, curv, tgt, gate, scale, res)
                 if len(corr) < self.metric.min_pairs:
                     raise RegistrationError(
                         f'only {len(corr)} correspondences within {gate:.4g} m at iteration '
@@ -226,7 +241,7 @@ class Registration:
                     break
             last = (pts, nrm, cov, curv, rows, tgt, gate, scale)
         pts, nrm, cov, curv, rows, tgt, gate, scale = last
-        corr, w = self._pairs(T, pts, nrm, cov, curv, tgt, gate, scale)
+        corr, w = self._pairs(T, pts, nrm, cov, curv, tgt, gate, scale, targets.resolution)
         if len(corr) < self.metric.min_pairs:
             raise RegistrationError(f'only {len(corr)} correspondences at the solution')
         r = self.metric.residuals(corr)
@@ -248,7 +263,7 @@ class Registration:
                     or self.weighter.name == 'normal_compatibility'
                     or any(r.name == 'normal_angle' for r in self.rejectors))
 
-    def _prepare_source(self, src, source_normals, scale):
+    def _prepare_source(self, src, source_normals, scale, res):
         c = self.config
         f = c.features
         vp = np.array([f.viewpoint_x, f.viewpoint_y, f.viewpoint_z])
@@ -256,7 +271,7 @@ class Registration:
             pre = source_normals
             if getattr(self.sampler, 'needs_normals', False) and pre is None:
                 pre = estimate_features(src, f.k_neighbors, viewpoint=vp).normals
-            rows = self.sampler(src, pre, scale)
+            rows = self.sampler(src, pre, scale, res)
         else:
             rows = np.arange(len(src))
         pts = src[rows]
@@ -269,7 +284,7 @@ class Registration:
                 cov = regularized_covariances(feats, f.covariance_epsilon)
         return pts, nrm, cov, curv, rows
 
-    def _pairs(self, T, pts, nrm, cov, curv, tgt: PreparedTarget, gate, scale):
+    def _pairs(self, T, pts, nrm, cov, curv, tgt: PreparedTarget, gate, scale, res):
         moved = transform_points(T, pts)
         mn = None if nrm is None else rotate_vectors(T, nrm)
         if self.matcher.name == 'compatible':
@@ -289,7 +304,7 @@ class Registration:
                 corr.target_cov = _plane_cov(corr.target_normals, tgt.covariance_epsilon)
             else:
                 corr.target_cov = tgt.covariances[corr.target_idx]
-        ctx = RejectionContext(scale=scale, source=moved, target=tgt)
+        ctx = RejectionContext(scale=scale, source=moved, target=tgt, resolution=res)
         for rej in self.rejectors:
             if len(corr) == 0:
                 break
@@ -333,6 +348,15 @@ class Registration:
 def _plane_cov(normals, eps):
     """Plane-like covariance ``I - (1 - eps) n n^T`` for analytic targets (Segal 2009)."""
     return np.eye(3)[None] - (1.0 - eps) * np.einsum('ni,nj->nij', normals, normals)
+
+
+def _spacing(points) -> float:
+    """Median nearest-neighbour spacing of (a subsample of) a cloud, for tiny clouds."""
+    if len(points) < 2:
+        return 1.0
+    sub = points[:: max(1, len(points) // 2000)]
+    d, _ = cKDTree(points).query(sub, k=2)
+    return float(np.median(d[:, 1])) or 1.0
 
 
 def _finite(points, normals):

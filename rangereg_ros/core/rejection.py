@@ -33,6 +33,7 @@ class RejectionContext:
     scale: float
     source: np.ndarray
     target: object
+    resolution: float = 0.0
 
 
 class _Checked:
@@ -43,13 +44,24 @@ class _Checked:
 @REJECTORS.register('max_distance')
 @dataclass(frozen=True)
 class MaxDistanceRejector(_Checked):
-    """Pairs farther apart than ``max_distance`` (Zhang 1994's fixed gate)."""
+    """Pairs farther apart than a gate (Zhang 1994's fixed distance threshold).
 
-    max_distance: float = field(default=1.0, metadata={
-        'doc': 'largest pair distance [m] (scaled by schedule.scales)', 'range': (0.0, None)})
+    The gate is ``max_distance`` [m], or, when that is 0, ``factor`` times the
+    registration's resolution (the voxel edge); both are scaled by the schedule level.
+    """
+
+    max_distance: float = field(default=0.0, metadata={
+        'doc': 'largest pair distance [m], scaled by schedule.scales; 0 = factor x resolution',
+        'range': (0.0, None)})
+    factor: float = field(default=5.0, metadata={
+        'doc': 'automatic gate in multiples of the resolution', 'range': (0.0, None)})
+
+    def gate(self, resolution: float, scale: float) -> float:
+        base = self.max_distance or self.factor * resolution
+        return base * scale if base > 0 else np.inf
 
     def __call__(self, corr, ctx):
-        return corr.distances <= self.max_distance * ctx.scale
+        return corr.distances <= self.gate(ctx.resolution, ctx.scale)
 
 
 @REJECTORS.register('trimmed')

@@ -21,7 +21,7 @@ class Sampler(Protocol):
     needs_normals: bool
 
     def __call__(self, points: Points, normals: Optional[Normals] = None,
-                 scale: float = 1.0) -> IntArray: ...
+                 scale: float = 1.0, resolution: float = 0.0) -> IntArray: ...
 
 
 SAMPLERS: Registry[Sampler] = Registry('sampling')
@@ -39,7 +39,7 @@ class _Checked:
 class AllSampler(_Checked):
     """Keep every point (Besl and McKay 1992)."""
 
-    def __call__(self, points, normals=None, scale=1.0):
+    def __call__(self, points, normals=None, scale=1.0, resolution=0.0):
         return np.arange(points.shape[0])
 
 
@@ -50,7 +50,7 @@ class UniformSampler(_Checked):
 
     step: int = field(default=4, metadata={'doc': 'keep every step-th point', 'range': (1, None)})
 
-    def __call__(self, points, normals=None, scale=1.0):
+    def __call__(self, points, normals=None, scale=1.0, resolution=0.0):
         step = max(1, int(round(self.step * scale)))
         return np.arange(0, points.shape[0], step)
 
@@ -63,7 +63,7 @@ class RandomSampler(_Checked):
     ratio: float = field(default=0.25, metadata={'doc': 'fraction kept', 'range': (0.0, 1.0)})
     seed: int = field(default=0, metadata={'doc': 'random seed (deterministic sampling)'})
 
-    def __call__(self, points, normals=None, scale=1.0):
+    def __call__(self, points, normals=None, scale=1.0, resolution=0.0):
         n = points.shape[0]
         m = max(1, int(round(n * min(1.0, self.ratio / scale))))
         rng = np.random.default_rng(self.seed)
@@ -73,13 +73,20 @@ class RandomSampler(_Checked):
 @SAMPLERS.register('voxel')
 @dataclass(frozen=True)
 class VoxelSampler(_Checked):
-    """One point per voxel of edge ``voxel_size`` (the point nearest the voxel centroid)."""
+    """One point per voxel (the point nearest the voxel centroid).
 
-    voxel_size: float = field(default=0.5, metadata={
-        'doc': 'voxel edge [m] (scaled by schedule.scales)', 'range': (0.0, None)})
+    ``voxel_size`` 0 (the default) picks the edge from the target so that about
+    ``target_points`` voxels are occupied, which suits a 15 cm bunny and a 100 m LiDAR
+    scan alike; the registration's resolution is then that edge.
+    """
 
-    def __call__(self, points, normals=None, scale=1.0):
-        return voxel_downsample(points, self.voxel_size * scale)
+    voxel_size: float = field(default=0.0, metadata={
+        'doc': 'voxel edge [m], scaled by schedule.scales; 0 = automatic', 'range': (0.0, None)})
+    target_points: int = field(default=8000, metadata={
+        'doc': 'automatic voxel size: about this many occupied voxels', 'range': (10, None)})
+
+    def __call__(self, points, normals=None, scale=1.0, resolution=0.0):
+        return voxel_downsample(points, (self.voxel_size or resolution) * scale)
 
 
 @SAMPLERS.register('normal_space')
@@ -97,7 +104,7 @@ class NormalSpaceSampler(_Checked):
     seed: int = field(default=0, metadata={'doc': 'random seed'})
     needs_normals = True
 
-    def __call__(self, points, normals=None, scale=1.0):
+    def __call__(self, points, normals=None, scale=1.0, resolution=0.0):
         n = points.shape[0]
         m = min(n, max(1, int(round(self.num_samples / scale**2))))
         if normals is None or m >= n:
@@ -134,7 +141,7 @@ class CovarianceSampler(_Checked):
     num_samples: int = field(default=2000, metadata={'doc': 'points kept', 'range': (1, None)})
     needs_normals = True
 
-    def __call__(self, points, normals=None, scale=1.0):
+    def __call__(self, points, normals=None, scale=1.0, resolution=0.0):
         n = points.shape[0]
         m = min(n, max(6, int(round(self.num_samples / scale**2))))
         if normals is None or m >= n:

@@ -1,0 +1,94 @@
+"""Shared benchmark helpers: the shared real data, initial-guess perturbations, timing."""
+
+from __future__ import annotations
+
+from pathlib import Path
+import resource
+import time
+import warnings
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = REPO.parent / 'shared' / 'data'
+BUNNY = DATA / 'stanford_bunny_scans'
+CACHE = REPO / 'bench' / '.cache'
+BUNNY_SCANS = ['bun000', 'bun045', 'bun090', 'bun180', 'bun270', 'bun315', 'chin',
+               'ear_back', 'top2', 'top3']
+
+
+def read_points(path: Path) -> np.ndarray:
+    """Read a cloud with the package's reader (cached as .npy: the bunny PLYs are ASCII)."""
+    CACHE.mkdir(exist_ok=True)
+    cached = CACHE / (path.stem + '.npy')
+    if cached.exists() and cached.stat().st_mtime >= path.stat().st_mtime:
+        return np.load(cached)
+    with warnings.catch_warnings():
+        warnings.simplefilter('ignore')
+        from rangereg_ros.core.io import read_points as rr_read
+        pts = np.asarray(rr_read(path), dtype=np.float64)
+    np.save(cached, pts)
+    return pts
+
+
+def bunny():
+    """(scans by name, T_world_scan by name) of the Stanford bunny."""
+    from rangereg_ros.core.datasets import read_bun_conf
+    poses = read_bun_conf(BUNNY / 'bun.conf')
+    return {n: read_points(BUNNY / f'{n}.ply') for n in BUNNY_SCANS}, poses
+
+
+def overlap(target: np.ndarray, source_in_target: np.ndarray, radius: float = 0.002) -> float:
+    """Fraction of source points within ``radius`` of the target."""
+    d, _ = cKDTree(target).query(source_in_target[::4], k=1, distance_upper_bound=radius)
+    return float(np.mean(np.isfinite(d)))
+
+
+def bunny_pairs(scans, poses, min_overlap: float = 0.3):
+    """Scan pairs (target, source, T_target_source, overlap) overlapping by at least
+    ``min_overlap`` both ways (23 pairs); the earlier scan of the list is the target."""
+    from rangereg_ros.core.geometry import invert, transform_points
+    out = []
+    for i, a in enumerate(BUNNY_SCANS):
+        for b in BUNNY_SCANS[i + 1:]:
+            T = invert(poses[a]) @ poses[b]
+            ov = min(overlap(scans[a], transform_points(T, scans[b])),
+                     overlap(scans[b], transform_points(invert(T), scans[a])))
+            if ov >= min_overlap:
+                out.append((a, b, T, ov))
+    return out
+
+
+def perturb(T_target_source, source, angle_deg, shift_m, seed):
+    """Rotate the true pose by ``angle_deg`` about a random axis through the aligned
+    source's centroid and shift it by ``shift_m`` in a random direction."""
+    rng = np.random.default_rng(seed)
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    R = Rotation.from_rotvec(axis * np.radians(angle_deg)).as_matrix()
+    c = source.mean(axis=0) @ T_target_source[:3, :3].T + T_target_source[:3, 3]
+    d = rng.normal(size=3)
+    d /= np.linalg.norm(d)
+    P = np.eye(4)
+    P[:3, :3] = R
+    P[:3, 3] = c - R @ c + d * shift_m
+    return P @ T_target_source
+
+
+def errors(T, T_ref):
+    """(translation error [m], rotation error [deg])."""
+    E = np.linalg.inv(T_ref) @ T
+    return float(np.linalg.norm(E[:3, 3])), float(np.degrees(
+        np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1))))
+
+
+def timed(fn, *args, **kw):
+    t = time.perf_counter()
+    out = fn(*args, **kw)
+    return out, time.perf_counter() - t
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0

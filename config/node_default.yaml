@@ -1,0 +1,36 @@
+# scan_aligner for 3-D LiDAR odometry (scan to local map), on top of the `default` preset.
+# Use:  scan_aligner --ros-args --params-file config/node_default.yaml
+# (`/**:` keys apply to any node name, also after `-r __node:=...`.)
+# For large clouds across processes also select the shipped Fast DDS profile:
+#   export FASTRTPS_DEFAULT_PROFILES_FILE=<prefix>/share/rangereg_ros/config/fastdds_large_clouds.xml
+/**:
+  ros__parameters:
+    preset: default
+    input: points
+    odom_frame: odom
+    qos:
+      reliability: best_effort
+      depth: 5
+    reference: local_map
+    min_range: 0.5
+    max_range: 100.0
+    motion_prior: constant_velocity
+    deskew: false
+    local_map:
+      voxel_size: 1.0
+      points_per_voxel: 20
+      max_points: 300000
+      max_range: 100.0
+    path:
+      max_length: 5000
+    save_map:
+      path: rangereg_map.ply
+    diagnostics:
+      period: 1.0
+      warn_rmse: 0.2
+      error_rmse: 1.0
+      warn_fitness: 0.5
+      error_fitness: 0.2
+    crosscheck:
+      kiss_icp: false
+      threshold: 0.5
