@@ -105,6 +105,8 @@ if analyze_motion is not None:
                   'latest scan', choices=('previous', 'model')),
         ParamSpec('motion.max_markers', int, 500, 'arrows in ~/motion_markers',
                   range=(1, 100000)),
+        ParamSpec('motion.max_points', int, 5000, 'each surface is thinned to at most this '
+                  'many points (evenly spaced rows) before the analysis', range=(10, 10000000)),
     ]
 READ_ONLY = ('input', 'qos.reliability', 'qos.depth', 'initial_guess.topic')
 
@@ -294,16 +296,15 @@ class ScanAligner(Node):
         t_start = time.perf_counter()
         kind = 'LaserScan' if isinstance(msg, LaserScan) else 'PointCloud2'
         try:
-            if kind == 'LaserScan':
-                w, h = len(msg.ranges), 1
-            else:
-                w, h = int(msg.width), int(msg.height)
-            if w * h > n['max_input_points']:
-                raise ValueError(f'{w * h} points exceed max_input_points '
-                                 f'{n["max_input_points"]}')
             data = self._decode(msg)
+            if data.num_raw > n['max_input_points']:
+                raise ValueError(f'{data.num_raw} points exceed max_input_points '
+                                 f'{n["max_input_points"]}')
         except (ValueError, TypeError, AttributeError) as err:
             self._drop(f'malformed {kind}: {err}')
+            return
+        if data.points.shape[0] == 0 and data.num_raw > 0:
+            self._drop(f'{kind} at {data.stamp_s:.3f} s: all {data.num_raw} points are NaN or inf')
             return
         frame = data.frame_id
         if not frame:
@@ -512,6 +513,9 @@ class ScanAligner(Node):
                                     'scans (or the model and one scan)')
                 return response
             self._motion_busy = True
+            cap = int(self.configs.node['motion.max_points'])
+            before = before[::max(1, -(-len(before) // cap))]
+            after = after[::max(1, -(-len(after) // cap))]
             stamp = self.get_clock().now().to_msg()
             cfg = self.configs.motion
         # the analysis runs in its own thread; the coroutine yields to the executor until the
