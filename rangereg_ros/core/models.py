@@ -76,6 +76,13 @@ def _unit(v: Array) -> Tuple[Array, Array]:
     return u, n
 
 
+def _towards(q: Array, p: Array, scale: float) -> Array:
+    """Unit vectors from p to q, zero where q lies on the model (within 1e-12 of its size)."""
+    u, n = _unit(q - p)
+    u[n <= 1e-12 * scale] = 0.0
+    return u
+
+
 def _pad3(a: Array) -> Array:
     if a.shape[-1] == 3:
         return a
@@ -411,7 +418,7 @@ class Polyline(Model):
         if self.dim == 2:
             normals = self.segment_normals[i].copy()
         else:
-            normals = _unit(q - p)[0]
+            normals = _towards(q, p, float(np.linalg.norm(np.ptp(self.vertices, axis=0))))
         return ClosestPoints(p, normals, dist, i)
 
     def sample_points(self, spacing: float) -> Array:
@@ -698,15 +705,30 @@ class _ImplicitModel(Model):
             conv[act[ok]] = True
         return x, conv
 
-    def _descent(self, q: Array, x: Array, iterations: int = 400) -> Array:
-        """Fallback: damped tangent steps towards q, each followed by projection onto f = 0."""
-        x, _ = self._project(x)
-        for _ in range(iterations):
-            n = _unit(self.grad(x))[0]
-            r = q - x
-            t = r - _dot(r, n)[:, None] * n
-            x, _ = self._project(x + 0.5 * t, iterations=8)
-        return x
+    def _constrained(self, q: Array, x0: Array) -> Array:
+        """Fallback: SLSQP on min |x - q|^2 s.t. f(x) = 0, one query at a time.
+
+        Used where Newton did not converge or ended farther than its seed (e.g. at the
+        creases of a superquadric with an exponent above 1, where f is not twice
+        differentiable).
+        """
+        from scipy.optimize import minimize
+        out = x0.copy()
+        s = self.scale
+        for k in range(q.shape[0]):
+            qk = q[k] / s
+
+            def obj(y, qk=qk):
+                r = y - qk
+                return 0.5 * float(r @ r), r
+
+            cons = {'type': 'eq', 'fun': lambda y: self.f((y * s)[None])[0],
+                    'jac': lambda y: self.grad((y * s)[None])[0] * s}
+            res = minimize(obj, x0[k] / s, jac=True, method='SLSQP', constraints=[cons],
+                           options={'ftol': 1e-16, 'maxiter': 200})
+            y, _ = self._project(res.x[None] * s, iterations=50)
+            out[k] = y[0]
+        return out
 
     def _closest_local(self, q: Array) -> Tuple[Array, Array]:
         """Closest points (N, d) on f = 0 and the number of queries that needed the fallback."""
@@ -719,7 +741,7 @@ class _ImplicitModel(Model):
         bad = ~conv | ~(dist <= d_seed + slack) | ~np.all(np.isfinite(x), axis=1)
         self.last_fallbacks = int(bad.sum())
         if np.any(bad):
-            xb = self._descent(q[bad], x0[bad])
+            xb = self._constrained(q[bad], x0[bad])
             xb2, conv2 = self._newton(q[bad], xb.copy())
             db = np.linalg.norm(xb - q[bad], axis=1)
             db2 = np.linalg.norm(xb2 - q[bad], axis=1)
@@ -1230,7 +1252,7 @@ class ParametricCurve(_ParametricModel):
 
     def _normals_at(self, u: Array, q: Array, p3: Array) -> Array:
         if self.dim == 3:
-            return _unit(q - p3)[0]
+            return _towards(q, p3, self.scale)
         t, _ = _unit(self._derivs(u)[0])
         return _pad3(np.stack([t[:, 1], -t[:, 0]], axis=1))
 
