@@ -36,3 +36,45 @@ def assert_transform_close(T, T_ref, trans_tol, rot_tol_deg):
     assert dt <= trans_tol and np.degrees(dr) <= rot_tol_deg, (
         f'transform off by {dt:.6f} m and {np.degrees(dr):.4f} deg '
         f'(tolerance {trans_tol} m, {rot_tol_deg} deg)')
+
+
+def room_scan(T_world_sensor, n_az=360, n_el=32, noise=0.002, seed=0):
+    """A LiDAR-like scan of a 8 x 6 x 3 m room with bumpy walls, in the sensor frame.
+
+    Rays on a spherical grid (random azimuth phase per scan, as real sensors jitter) hit
+    the box walls; each hit is moved along the wall normal by a smooth bump so that the
+    walls constrain all six degrees of freedom.
+    """
+    rng = np.random.default_rng(seed)
+    az = (np.arange(n_az) + rng.uniform()) / n_az * 2 * np.pi
+    el = np.radians(np.linspace(-30, 30, n_el)) + np.radians(rng.uniform(-0.3, 0.3))
+    A, E = np.meshgrid(az, el)
+    d = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
+    d_w = d @ T_world_sensor[:3, :3].T
+    o = T_world_sensor[:3, 3]
+    lo, hi = np.array([-4.0, -3.0, -1.2]), np.array([4.0, 3.0, 1.8])
+    with np.errstate(divide='ignore', invalid='ignore'):
+        t_hi = (hi - o) / d_w
+        t_lo = (lo - o) / d_w
+    t_exit = np.where(d_w > 0, t_hi, np.where(d_w < 0, t_lo, np.inf))
+    axis = np.argmin(t_exit, axis=1)
+    t = t_exit[np.arange(len(d)), axis]
+    p = o + t[:, None] * d_w
+    rows = np.arange(len(d))
+    u = p[rows, (axis + 1) % 3]
+    v = p[rows, (axis + 2) % 3]
+    bump = 0.08 * np.sin(1.7 * u + axis) * np.cos(2.3 * v) + 0.04 * np.sin(3.1 * u * v)
+    sign = np.where(d_w[np.arange(len(d)), axis] > 0, -1.0, 1.0)   # inward normal
+    p[np.arange(len(d)), axis] += sign * bump
+    p += noise * rng.normal(size=p.shape)
+    R, tr = T_world_sensor[:3, :3], T_world_sensor[:3, 3]
+    return (p - tr) @ R
+
+
+def pose(x=0.0, y=0.0, z=0.0, roll=0.0, pitch=0.0, yaw=0.0):
+    """4x4 from translation [m] and roll/pitch/yaw [rad] (REP 103 order)."""
+    from scipy.spatial.transform import Rotation
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler('xyz', [roll, pitch, yaw]).as_matrix()
+    T[:3, 3] = [x, y, z]
+    return T

@@ -115,23 +115,34 @@ def _quat_wxyz_to_matrix(w, x, y, z):
 @dataclass(frozen=True)
 class OrthonormalSolver(_ClosedForm):
     """Orthonormal matrices (Horn, Hilden and Negahdaripour 1988): ``R = M (M^T M)^-1/2``
-    with ``M = sum w q p^T`` (Eq. 5), from the eigen-decomposition of ``M^T M``.
+    with ``M = sum w q p^T`` (Eq. 5), the orthonormal factor of the polar decomposition.
 
-    When ``M`` is rank-deficient (coplanar points) or ``det M < 0`` the inverse square root
-    cannot give a rotation; the third column pair is then completed by cross products of
-    the two dominant ones (Sec. 5), which yields the best proper rotation.
+    ``(M^T M)^-1/2`` is not formed explicitly (squaring ``M`` loses half the digits on
+    nearly degenerate sets); the polar factor comes from the scaled Newton iteration
+    ``X <- (g X + X^-T / g) / 2`` (Higham 1986), which converges to it. When ``M`` is
+    rank-deficient (coplanar points) or ``det M < 0``, the smallest eigen-direction's term
+    is completed by cross products of the two dominant ones (Sec. 5), the best proper
+    rotation.
     """
 
     def rotation(self, p0, q0, w):
         M = (q0 * w[:, None]).T @ p0
+        s = np.linalg.svd(M, compute_uv=False)
+        if np.linalg.det(M) > 0 and s[2] > 1e-13 * s[0]:
+            X = M / s[0]
+            for _ in range(60):
+                Xi = np.linalg.inv(X)
+                g = np.sqrt(np.linalg.norm(Xi) / np.linalg.norm(X))
+                X_new = 0.5 * (g * X + Xi.T / g)
+                if np.abs(X_new - X).max() < 1e-15:
+                    return X_new
+                X = X_new
+            return X
         lam, V = np.linalg.eigh(M.T @ M)              # ascending
         lam = np.clip(lam, 0.0, None)
-        scale = max(lam[-1], 1e-300)
-        if lam[0] > 1e-12 * scale and np.linalg.det(M) > 0:
-            return M @ (V / np.sqrt(lam)) @ V.T
-        v1, v2 = V[:, 2], V[:, 1]
-        if lam[1] <= 1e-24 * scale:
+        if lam[1] <= 1e-24 * max(lam[2], 1e-300):
             raise RegistrationError('orthonormal: correspondences are collinear')
+        v1, v2 = V[:, 2], V[:, 1]
         u1, u2 = M @ v1 / np.sqrt(lam[2]), M @ v2 / np.sqrt(lam[1])
         return np.outer(u1, v1) + np.outer(u2, v2) + np.outer(np.cross(u1, u2),
                                                                np.cross(v1, v2))

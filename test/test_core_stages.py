@@ -1,0 +1,134 @@
+"""Every registered variant of every stage works in a full pipeline with known truth."""
+
+import numpy as np
+import pytest
+
+from conftest import assert_transform_close, pose, room_scan
+from rangereg_ros.core.config import default_config
+from rangereg_ros.core.icp import Registration
+from rangereg_ros.core.matching import MATCHERS
+from rangereg_ros.core.metrics import METRICS
+from rangereg_ros.core.rejection import REJECTORS
+from rangereg_ros.core.sampling import SAMPLERS
+from rangereg_ros.core.weighting import WEIGHTERS
+
+T_WORLD_TARGET = pose(0.2, -0.3, 0.1, yaw=0.3)
+T_WORLD_SOURCE = pose(0.32, -0.22, 0.12, roll=0.01, pitch=-0.02, yaw=0.34)
+T_GT = np.linalg.inv(T_WORLD_TARGET) @ T_WORLD_SOURCE
+
+
+@pytest.fixture(scope='module')
+def scans():
+    target = room_scan(T_WORLD_TARGET, seed=1)
+    source = room_scan(T_WORLD_SOURCE, seed=2)
+    return source, target
+
+
+@pytest.fixture(scope='module')
+def dense_scans():
+    """Point-to-point needs a dense target (sparse rings bias it, as kiss-icp notes)."""
+    return (room_scan(T_WORLD_SOURCE, n_az=720, n_el=64, seed=2),
+            room_scan(T_WORLD_TARGET, n_az=720, n_el=64, seed=1))
+
+
+def _align(scans, overrides, trans_tol=0.01, rot_tol=0.2):
+    source, target = scans
+    cfg = default_config().with_overrides({'schedule.scales': [1.0], **overrides})
+    res = Registration(cfg).register(source, target, np.eye(4))
+    assert_transform_close(res.T_target_source, T_GT, trans_tol, rot_tol)
+    assert res.num_correspondences >= 6 and 0 < res.fitness <= 1
+    return res
+
+
+@pytest.mark.parametrize('name', SAMPLERS.names())
+def test_every_sampler(scans, name):
+    extra = {'sampling.random.ratio': 0.2} if name == 'random' else {}
+    _align(scans, {'sampling.method': name, **extra})
+
+
+@pytest.mark.parametrize('name', MATCHERS.names())
+def test_every_matcher(scans, name):
+    extra = {}
+    if name == 'projection':   # a 360 x 32 spinning scan: spherical image of the target
+        extra = {'matching.projection.width': 360, 'matching.projection.height': 32,
+                 'sampling.apply_to': 'source'}
+    _align(scans, {'matching.method': name, **extra})
+
+
+@pytest.mark.parametrize('name', WEIGHTERS.names())
+def test_every_weighter(scans, name):
+    extra = {f'weighting.{name}.scale_estimate': 'mad'} if name in (
+        'huber', 'cauchy', 'geman_mcclure', 'tukey') else {}
+    _align(scans, {'weighting.method': name, **extra})
+
+
+@pytest.mark.parametrize('name', REJECTORS.names())
+def test_every_rejector(scans, name):
+    _align(scans, {'rejection.methods': ['max_distance', name]})
+
+
+def test_rejectors_combine_in_order(scans):
+    res = _align(scans, {'rejection.methods': ['max_distance', 'trimmed', 'one_to_one',
+                                                'inconsistent_pairs']})
+    single = _align(scans, {'rejection.methods': ['max_distance']})
+    assert res.num_correspondences < single.num_correspondences
+
+
+@pytest.mark.parametrize('metric,solver', [(m, s) for m in METRICS.names()
+                                           for s in sorted(METRICS.get(m).solvers)])
+def test_every_metric_solver_pair(scans, dense_scans, metric, solver):
+    if metric == 'point_to_point':   # full-resolution target, sampled source
+        _align(dense_scans, {'metric': metric, 'solver': solver, 'sampling.apply_to': 'source',
+                             'convergence.max_iterations': 60})
+    else:
+        _align(scans, {'metric': metric, 'solver': solver, 'convergence.max_iterations': 60})
+
+
+def test_planar_dof_keeps_roll_pitch_z_fixed():
+    T_src = pose(0.25, 0.1, 0.0, yaw=0.08)
+    source, target = room_scan(T_src, seed=3), room_scan(np.eye(4), seed=4)
+    cfg = default_config().with_overrides({'dof': 'planar'})
+    res = Registration(cfg).register(source, target)
+    T = res.T_target_source
+    assert abs(T[2, 3]) < 1e-12 and abs(T[2, 0]) < 1e-12 and abs(T[2, 1]) < 1e-12
+    assert_transform_close(T, T_src, 0.01, 0.2)
+
+
+def test_2d_input_is_accepted_with_planar_preset():
+    from rangereg_ros.core.config import load_config
+    rng = np.random.default_rng(0)
+    t = np.linspace(0, 2 * np.pi, 720, endpoint=False)
+    r = 3.0 + 0.4 * np.sin(3 * t) + 0.2 * np.cos(5 * t)
+    target = np.stack([r * np.cos(t), r * np.sin(t)], 1)
+    yaw, tx, ty = 0.05, 0.1, -0.05
+    c, s = np.cos(yaw), np.sin(yaw)
+    R = np.array([[c, -s], [s, c]])
+    # source = target points seen from the moved sensor: p_source = R^T (p - t)
+    source = (target[::2] - [tx, ty]) @ R + 0.002 * rng.normal(size=(360, 2))
+    res = Registration(load_config('planar_2d')).register(source, target)
+    T_gt = pose(tx, ty, 0.0, yaw=yaw)
+    assert_transform_close(res.T_target_source, T_gt, 0.01, 0.3)
+
+
+def test_result_carries_history_covariance_and_degeneracy(scans):
+    res = _align(scans, {})
+    assert res.history and res.history[-1]['iteration'] == res.iterations
+    assert res.covariance.shape == (6, 6)
+    assert np.all(np.linalg.eigvalsh(res.covariance) > 0)
+    assert res.residuals.shape == (res.num_correspondences,) == res.weights.shape
+    assert res.correspondences.shape == (res.num_correspondences, 2)
+    assert res.degeneracy.condition_number < 1e3 and not res.degeneracy.degenerate
+
+
+def test_degeneracy_flags_a_corridor():
+    """Two parallel walls: translation along them is unobservable (weak direction ~ tx)."""
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-10, 10, 6000)
+    z = rng.uniform(-1, 1, 6000)
+    side = np.where(rng.uniform(size=6000) < 0.5, -1.5, 1.5)
+    target = np.stack([x, side, z], 1)
+    source = target + [0.05, 0.0, 0.0] + 0.001 * rng.normal(size=target.shape)
+    res = Registration(default_config()).register(source, target)
+    assert res.degeneracy.degenerate
+    weak = np.abs(res.degeneracy.weak_directions)
+    assert np.any(weak[:, 3] > 0.9), res.degeneracy.weak_directions
