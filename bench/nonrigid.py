@@ -1,0 +1,196 @@
+"""Benchmark: nonrigid surface motion, full vs small-deformation vs deformable CPD (pycpd).
+
+Cases (Laskov & Kambhamettu, PAMI 2003, sec. 6 style experiments):
+  (a) paper bending: a 2 m x 1 m sheet rolled isometrically by five total bend angles;
+  (b) face: the face scan ``face-x.txt`` deformed by a synthetic smile and an opening mouth,
+      five magnitudes each;
+  (c) real nonrigid pairs ``face-x/face-y`` and ``bunny-x/bunny-y`` (row i <-> row i).
+In every case the before- and after-surfaces are sampled independently (disjoint random
+subsets or independent samples); the error of a before point is ``|x + v(x) - gt(x)|``.
+All methods run in this process on the same data with one BLAS thread each.
+
+Run:  /work/benchvenv/bin/python bench/nonrigid.py [--quick] [--points N] [--png FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+import tracemalloc
+
+os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
+os.environ.setdefault('OMP_NUM_THREADS', '1')
+os.environ.setdefault('MKL_NUM_THREADS', '1')
+
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+DATA = REPO.parent / 'shared' / 'data' / 'cpd_nonrigid_probreg'
+
+from rangereg_ros.core.nonrigid import NonrigidMotion  # noqa: E402
+
+
+# --------------------------------------------------------------------------- deformations
+def bend(p, angle):
+    """Roll the sheet (x in [-1, 1]) isometrically about an axis parallel to y."""
+    if angle == 0:
+        return p.copy()
+    R = 2.0 / angle
+    th = p[:, 0] / R
+    return np.c_[R * np.sin(th), p[:, 1], R * (1 - np.cos(th)) + p[:, 2]]
+
+
+def sheet(rng, n):
+    return np.c_[rng.uniform(-1, 1, n), rng.uniform(-0.5, 0.5, n), np.zeros(n)]
+
+
+# Face frame of face-x.txt (mm): +x runs down the face, y across it, -z towards the camera.
+# The mouth centre is where the real face-x -> face-y motion is largest.
+MOUTH = np.array([115.0, -47.0])
+
+
+def _mouth_depth(face):
+    d = np.sum((face[:, :2] - MOUTH) ** 2, axis=1)
+    return float(np.median(face[d < 15.0 ** 2, 2]))
+
+
+def smile(p, s, zm):
+    """Mouth corners (+-25 mm across) move up, out and back by up to ``s`` mm."""
+    out = p.copy()
+    for side in (-1.0, 1.0):
+        c = np.array([MOUTH[0], MOUTH[1] + side * 25.0, zm])
+        w = np.exp(-np.sum((p - c) ** 2, axis=1) / (2 * 15.0 ** 2))
+        d = np.array([-0.7, 0.5 * side, 0.3])
+        out += s * w[:, None] * d / np.linalg.norm(d)
+    return out
+
+
+def open_mouth(p, deg, zm):
+    """The jaw below the mouth rotates about a hinge 30 mm up and 80 mm behind it."""
+    t = np.clip((p[:, 0] - (MOUTH[0] + 3.0)) / 10.0, 0.0, 1.0)
+    w = t * t * (3 - 2 * t)
+    pivot = np.array([MOUTH[0] - 30.0, zm + 80.0])
+    ang = np.radians(deg) * w
+    xz = p[:, [0, 2]] - pivot
+    c, s = np.cos(ang), np.sin(ang)
+    # positive angle moves the chin down (+x) and back (+z)
+    rx = c * xz[:, 0] - s * xz[:, 1]
+    rz = s * xz[:, 0] + c * xz[:, 1]
+    out = p.copy()
+    out[:, 0], out[:, 2] = rx + pivot[0], rz + pivot[1]
+    return out
+
+
+# --------------------------------------------------------------------------- methods
+def run_ours(method):
+    def fit(before, after):
+        return NonrigidMotion(method=method).fit(before, after).result_.moved
+    return fit
+
+
+def run_cpd(before, after):
+    from pycpd import DeformableRegistration
+    mu = before.mean(axis=0)
+    s = float(np.sqrt(np.mean(np.sum((before - mu) ** 2, axis=1))))
+    reg = DeformableRegistration(X=(after - mu) / s, Y=(before - mu) / s, alpha=2.0, beta=2.0)
+    ty, _ = reg.register()
+    return ty * s + mu
+
+
+METHODS = [('full', run_ours('full')), ('small_def', run_ours('small_deformation')),
+           ('pycpd', run_cpd)]
+
+
+def measure(fn, before, after, gt):
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    moved = fn(before, after)
+    dt = time.perf_counter() - t0
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    e = np.linalg.norm(moved - gt, axis=1)
+    return float(e.mean()), float(e.max()), dt, peak / 2 ** 20
+
+
+# --------------------------------------------------------------------------- cases
+def cases(args):
+    rng = np.random.default_rng(args.seed)
+    n = args.points
+    angles = [30, 60, 90, 135, 180] if not args.quick else [60, 180]
+    for deg in angles:
+        b = sheet(rng, n)
+        a = bend(sheet(rng, n), np.radians(deg))
+        yield 'bending', f'{deg} deg', b, a, bend(b, np.radians(deg))
+    face = np.loadtxt(DATA / 'face-x.txt')
+    zm = _mouth_depth(face)
+    perm = rng.permutation(face.shape[0])
+    fb, fa = face[perm[:n]], face[perm[n:2 * n]]
+    for s in ([2, 4, 6, 8, 10] if not args.quick else [4, 10]):
+        yield 'smile', f'{s} mm', fb, smile(fa, s, zm), smile(fb, s, zm)
+    for deg in ([3, 6, 9, 12, 15] if not args.quick else [6, 15]):
+        yield 'open_mouth', f'{deg} deg', fb, open_mouth(fa, deg, zm), open_mouth(fb, deg, zm)
+    for name in ('face', 'bunny'):
+        x = np.loadtxt(DATA / f'{name}-x.txt')
+        y = np.loadtxt(DATA / f'{name}-y.txt')
+        perm = rng.permutation(x.shape[0])
+        m = min(n, x.shape[0] // 2)
+        ib, ia = perm[:m], perm[m:2 * m]
+        yield 'real', f'{name} x->y', x[ib], y[ia], y[ib]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--points', type=int, default=2000, help='points per surface')
+    ap.add_argument('--quick', action='store_true', help='two magnitudes per case')
+    ap.add_argument('--seed', type=int, default=0)
+    ap.add_argument('--png', default=str(REPO / 'bench' / 'nonrigid_error_curves.png'))
+    ap.add_argument('--methods', default='full,small_def,pycpd')
+    args = ap.parse_args(argv)
+    use = [m for m in METHODS if m[0] in args.methods.split(',')]
+    rows = []
+    hdr = (f'{"case":<11} {"deformation":<12} {"gt max":>8} {"method":<10} {"mean err":>9} '
+           f'{"max err":>9} {"mean/size":>9} {"max/size":>9} {"time s":>7} {"peak MiB":>8}')
+    print(hdr)
+    print('-' * len(hdr))
+    for case, label, before, after, gt in cases(args):
+        size = float(np.linalg.norm(before.max(axis=0) - before.min(axis=0)))
+        gt_max = float(np.linalg.norm(gt - before, axis=1).max())
+        for name, fn in use:
+            mean, mx, dt, mem = measure(fn, before, after, gt)
+            rows.append((case, label, gt_max, name, mean, mx, size, dt, mem))
+            print(f'{case:<11} {label:<12} {gt_max:8.3f} {name:<10} {mean:9.4f} {mx:9.4f} '
+                  f'{mean / size:9.5f} {mx / size:9.5f} {dt:7.1f} {mem:8.0f}', flush=True)
+    print('sizes: bending sheet diagonal 2.236 m; face bbox diagonal in mm; '
+          'errors in the data units')
+    _plot(rows, args.png)
+    print(f'curves: {args.png}')
+    return 0
+
+
+def _plot(rows, path):
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    cases_ = ['bending', 'smile', 'open_mouth']
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    for ax, case in zip(axes, cases_):
+        for name in sorted({r[3] for r in rows}):
+            pts = sorted((r[2] / r[6], r[4] / r[6]) for r in rows if r[0] == case and r[3] == name)
+            if pts:
+                ax.plot(*zip(*pts), marker='o', label=name)
+        ax.set_title(case)
+        ax.set_xlabel('max ground-truth displacement / surface size')
+        ax.set_ylabel('mean correspondence error / surface size')
+        ax.grid(True, alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,196 @@
+"""``rangereg motion BEFORE AFTER``: nonrigid surface-motion analysis (Gaussian-RBF field)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+import sys
+from typing import Any, Dict, Optional
+
+import numpy as np
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        'motion', help='nonrigid motion field from BEFORE to AFTER surface',
+        description='Estimate one Gaussian-RBF motion field taking the BEFORE surface onto '
+        'the AFTER surface (Laskov & Kambhamettu 2003): per-point displacement, modulus of '
+        'dilation, divergence and residuals. The surfaces may be sampled independently.')
+    p.add_argument('before', help='before-motion surface (PLY, PCD, XYZ/CSV/TXT, ...)')
+    p.add_argument('after', help='after-motion surface')
+    p.add_argument('--config', metavar='YAML', default=None,
+                   help='YAML with motion parameters (top level, a "motion:" section or '
+                   'ros__parameters)')
+    p.add_argument('--set', metavar='KEY=VALUE', action='append', default=[],
+                   help='override a motion parameter, e.g. method=small_deformation or '
+                   'motion.sigma=0.02')
+    p.add_argument('--out', metavar='FILE',
+                   help='write the before-surface with dx, dy, dz, magnitude, dilation, '
+                   'divergence, residual, normal_residual (.ply or .npz)')
+    p.add_argument('--json', action='store_true', help='print one JSON summary')
+    p.add_argument('--correspondence', metavar='FILE|rows',
+                   help='ground-truth pairs (text, two integer columns: before row, after row) '
+                   'or "rows" (row i <-> row i) to report correspondence errors')
+    p.add_argument('--plot', metavar='FILE.png', help='render the displacement field')
+    p.add_argument('--interpolate', metavar='K', type=int, default=0,
+                   help='write K intermediate surfaces between before and after (needs --out; '
+                   'files <out>_01 ... <out>_K)')
+    p.add_argument('--quiet', action='store_true', help='no progress on stderr')
+    return p
+
+
+def _read(path: str) -> np.ndarray:
+    from rangereg_ros.core.io import read_points
+    return read_points(path)
+
+
+def _load_config(args) -> Any:
+    from rangereg_ros.cli.align import parse_sets
+    from rangereg_ros.core.config import read_yaml_config
+    from rangereg_ros.core.nonrigid import MotionConfig
+    from rangereg_ros.core.types import ConfigError
+    cfg = MotionConfig()
+    if args.config:
+        data = read_yaml_config(Path(args.config))
+        if 'motion' in data:
+            if not isinstance(data['motion'], dict):
+                raise ConfigError(f'{args.config}: "motion" must be a mapping')
+            data = data['motion']
+        cfg = cfg.with_overrides(data)
+    return cfg.with_overrides(parse_sets(args.set))
+
+
+def _ground_truth(spec: str, nb: int, na: int) -> np.ndarray:
+    from rangereg_ros.cli.main import CliError
+    if spec == 'rows':
+        if nb != na:
+            raise CliError(f'--correspondence rows needs surfaces of equal size, got {nb} and '
+                           f'{na} points')
+        return np.repeat(np.arange(nb)[:, None], 2, axis=1)
+    path = Path(spec)
+    if not path.is_file():
+        raise CliError(f'--correspondence: {spec} is neither "rows" nor an existing file')
+    try:
+        pairs = np.loadtxt(path, ndmin=2, comments='#', delimiter=None)
+    except ValueError as err:
+        raise CliError(f'--correspondence {spec}: not two integer columns ({err})') from None
+    if pairs.shape[1] != 2 or pairs.shape[0] == 0 or np.any(pairs != np.round(pairs)):
+        raise CliError(f'--correspondence {spec}: expected two integer columns (before row, '
+                       f'after row), got shape {pairs.shape}')
+    pairs = pairs.astype(np.intp)
+    if pairs.min() < 0 or pairs[:, 0].max() >= nb or pairs[:, 1].max() >= na:
+        raise CliError(f'--correspondence {spec}: index out of range (before has {nb} points, '
+                       f'after {na})')
+    return pairs
+
+
+def _write(path: str, result, points: Optional[np.ndarray] = None) -> None:
+    from rangereg_ros.cli.main import CliError
+    ext = Path(path).suffix.lower()
+    f = result.fields()
+    extra = {k: np.asarray(v) for k, v in f.items() if k not in ('x', 'y', 'z')}
+    extra['residual'] = result.residual
+    extra['normal_residual'] = result.normal_residual
+    pts = result.points if points is None else points
+    if ext == '.ply':
+        from rangereg_ros.core.io import write_ply
+        write_ply(path, pts, fields=extra)
+    elif ext == '.npz':
+        np.savez_compressed(
+            path, points=pts, displacement=result.displacement, matched=result.matched,
+            matched_index=result.matched_index, normals=result.normals, r1=result.r1,
+            r2=result.r2, k1=result.k1, k2=result.k2, T_after_before=result.T_after_before,
+            summary=json.dumps(result.summary()), **extra)
+    else:
+        raise CliError(f'--out {path}: unknown extension {ext or "(none)"!r}; use .ply or .npz')
+
+
+def _plot(path: str, result) -> None:
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    p, d = result.points, result.displacement
+    mag = result.magnitude
+    step = max(1, p.shape[0] // 1500)
+    fig = plt.figure(figsize=(11, 5))
+    ax = fig.add_subplot(1, 2, 1, projection='3d')
+    sc = ax.scatter(p[:, 0], p[:, 1], p[:, 2], c=mag, s=2, cmap='viridis')
+    q = slice(None, None, step)
+    ax.quiver(p[q, 0], p[q, 1], p[q, 2], d[q, 0], d[q, 1], d[q, 2], color='k',
+              linewidth=0.5, arrow_length_ratio=0.2)
+    ax.set_title('displacement [m]')
+    fig.colorbar(sc, ax=ax, shrink=0.7)
+    ax2 = fig.add_subplot(1, 2, 2, projection='3d')
+    sc2 = ax2.scatter(p[:, 0], p[:, 1], p[:, 2], c=result.dilation, s=2, cmap='coolwarm')
+    ax2.set_title('modulus of dilation')
+    fig.colorbar(sc2, ax=ax2, shrink=0.7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(args) -> int:
+    from rangereg_ros.cli.main import CliError
+    from rangereg_ros.core.nonrigid import NonrigidMotion
+    cfg = _load_config(args)
+    if args.interpolate < 0:
+        raise CliError(f'--interpolate must be >= 0, got {args.interpolate}')
+    if args.interpolate and not args.out:
+        raise CliError('--interpolate needs --out FILE to name the intermediate surfaces')
+    if args.out and Path(args.out).suffix.lower() not in ('.ply', '.npz'):
+        raise CliError(f'--out {args.out}: unknown extension; use .ply or .npz')
+    before, after = _read(args.before), _read(args.after)
+    pairs = (_ground_truth(args.correspondence, before.shape[0], after.shape[0])
+             if args.correspondence else None)
+
+    def progress(info: Dict[str, Any]) -> None:
+        it, n = info['iteration'], info['iterations']
+        if it == 1 or it % 5 == 0 or it == n:
+            print(f'motion: iteration {it}/{n} rms={info["rms"]:.6g} moved={info["moved"]:.3g} '
+                  f'({info["elapsed_s"]:.1f} s)', file=sys.stderr, flush=True)
+
+    est = NonrigidMotion(cfg, callback=None if args.quiet else progress)
+    result = est.fit(before, after).result_
+    summary = result.summary()
+    if pairs is not None:
+        size = float(np.linalg.norm(before.max(axis=0) - before.min(axis=0)))
+        err = np.linalg.norm(result.moved[pairs[:, 0]] - after[pairs[:, 1]], axis=1)
+        summary['correspondence'] = {
+            'pairs': int(pairs.shape[0]), 'mean_error': float(err.mean()),
+            'max_error': float(err.max()), 'rms_error': float(np.sqrt(np.mean(err ** 2))),
+            'mean_error_fraction': float(err.mean() / size) if size > 0 else float('nan'),
+            'surface_size': size}
+    if args.out:
+        _write(args.out, result)
+        written = [args.out]
+        if args.interpolate:
+            out = Path(args.out)
+            k = args.interpolate
+            for i in range(1, k + 1):
+                name = out.with_name(f'{out.stem}_{i:02d}{out.suffix}')
+                frac = i / (k + 1)
+                _write_interp(name, result, frac)
+                written.append(str(name))
+        summary['written'] = written
+    if args.plot:
+        _plot(args.plot, result)
+        summary['plot'] = args.plot
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f'points {summary["points"]}  method {summary["method"]}  iterations '
+              f'{summary["iterations"]}  time {summary["time_s"]:.2f} s')
+        print(f'displacement mean {summary["mean_displacement"]:.6g}  max '
+              f'{summary["max_displacement"]:.6g}  residual rms {summary["residual_rms"]:.6g}')
+        print(f'dilation {summary["dilation_min"]:.4f} .. {summary["dilation_max"]:.4f}')
+        if 'correspondence' in summary:
+            c = summary['correspondence']
+            print(f'correspondence error mean {c["mean_error"]:.6g}  max {c["max_error"]:.6g} '
+                  f'({100 * c["mean_error_fraction"]:.3f} % of size)')
+    return 0
+
+
+def _write_interp(path: Path, result, frac: float) -> None:
+    """Surface ``x + frac * v(x)`` along the recovered correspondence, with the fields."""
+    _write(str(path), result, points=result.points + frac * result.displacement)

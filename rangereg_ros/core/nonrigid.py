@@ -1,0 +1,753 @@
+"""Nonrigid surface-motion analysis: one Gaussian-RBF motion field over the whole surface.
+
+The motion of the before-surface is the field (Laskov & Kambhamettu, PAMI 2003, sec. 4)
+
+    V(x) = A x + t + sum_j w_j exp(-|x - c_j|^2 / (2 sigma^2)),
+
+with centres ``c_j`` a farthest-point subset of the before-surface. It is estimated by
+least squares, iterating correspondences and field, on
+
+* closeness of corresponding points: ``x + V(x) = y`` (point-to-point) and
+  ``n'.(x + V(x) - y) = 0`` (point-to-plane), matched both ways with k-d trees;
+* the nonrigid shape relationship in each point's principal frame (r1, r2, n), with the
+  orthogonal principal parameterisation (E = G = 1, F = 0 at the point; Kambhamettu &
+  Goldgof, CVGIP:IU 1994, sec. 3). After motion the tangents are
+  ``X'_1 = r1 + J r1`` and ``X'_2 = r2 + J r2`` (J = dV/dx), so
+
+  - the after-motion normal is ``n' ~ X'_1 x X'_2``: the observed after-surface normal
+    must satisfy ``n'_obs . X'_1 = n'_obs . X'_2 = 0`` (linear in the field);
+  - the first fundamental form after motion is ``E' = |X'_1|^2``, ``F' = X'_1.X'_2``,
+    ``G' = |X'_2|^2`` and the modulus of dilation (area ratio) is
+    ``delta = sqrt(E'G' - F'^2) / sqrt(EG - F^2) = |X'_1 x X'_2|``;
+  - the divergence of the motion over the surface is ``div = r1.J r1 + r2.J r2``.
+
+  Under conformal (homothetic) motion the Gaussian curvature scales as ``K' = K / delta``
+  (Kambhamettu & Goldgof 1994, eq. for homothetic motion), which gives an observed
+  dilation ``delta_obs = K / K'`` where both curvatures are reliable, and 1 (isometry,
+  e.g. bending) elsewhere;
+* smoothness: the RKHS norm of the RBF part, ``lambda tr(W^T G_cc W)`` (the motion
+  coherence term of Myronenko & Song, PAMI 2010, eq. (21)), annealed from strong to weak.
+
+``method='full'`` uses the exact relations above (the dilation one linearised by
+Gauss-Newton at every iteration). ``method='small_deformation'`` uses their first-order
+forms, the small-deformation approximation of Kambhamettu & Goldgof (1994):
+``n' ~ n - (n.J r1) r1 - (n.J r2) r2`` and ``delta ~ 1 + div``.
+
+Memory is O((N + M) K) for N points and K basis functions: centres are a subset, matching
+uses k-d trees and every per-point quantity is evaluated in chunks; the least-squares system
+is (3K x 3K).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+import time
+import typing
+from typing import Any, Callable, Dict, List, Optional, Tuple
+
+import numpy as np
+from scipy import linalg
+from scipy.spatial import cKDTree
+
+from .registry import check_range
+from .surface import principal_frames
+from .types import ConfigError, FloatArray, IntArray, Points, RegistrationError
+
+_METHODS = ('full', 'small_deformation')
+_DILATION_TARGETS = ('curvature', 'isometric')
+_CHUNK = 4096
+
+
+# --------------------------------------------------------------------------- configuration
+@dataclass(frozen=True)
+class MotionConfig:
+    """Hyperparameters of the motion analysis (CLI ``--set K=V``, ROS ``motion.<field>``)."""
+
+    method: str = field(default='full', metadata={
+        'doc': 'nonrigid shape relationship: full (exact) or small_deformation (first order)',
+        'choices': _METHODS})
+    sigma: float = field(default=0.0, metadata={
+        'doc': 'Gaussian RBF width [m]; 0 = sigma_factor x mean centre spacing',
+        'range': (0.0, None)})
+    sigma_factor: float = field(default=1.5, metadata={
+        'doc': 'automatic sigma as a multiple of the mean nearest-centre spacing',
+        'range': (0.1, 20.0)})
+    max_centres: int = field(default=150, metadata={
+        'doc': 'RBF centres (farthest-point subset of the before-surface)',
+        'range': (4, 5000)})
+    max_fit_points: int = field(default=4000, metadata={
+        'doc': 'points per surface used in each least-squares fit (random subset)',
+        'range': (50, 1000000)})
+    iterations: int = field(default=40, metadata={
+        'doc': 'maximum correspondence / field iterations', 'range': (1, 1000)})
+    anneal_iterations: int = field(default=20, metadata={
+        'doc': 'iterations over which smoothness decays from smoothness_start to smoothness',
+        'range': (0, 1000)})
+    tolerance: float = field(default=1.0e-4, metadata={
+        'doc': 'stop when fit points move less than this fraction of the surface size '
+               '(after annealing)', 'range': (0.0, 1.0)})
+    smoothness: float = field(default=1.0e-3, metadata={
+        'doc': 'final weight of the RBF smoothness (RKHS norm) term', 'range': (0.0, None)})
+    smoothness_start: float = field(default=0.01, metadata={
+        'doc': 'initial smoothness weight (coarse-to-fine annealing)', 'range': (0.0, None)})
+    point_weight: float = field(default=1.0, metadata={
+        'doc': 'weight of point-to-point closeness of corresponding points',
+        'range': (0.0, None)})
+    plane_weight: float = field(default=1.0, metadata={
+        'doc': 'weight of point-to-plane closeness (after-surface normal)',
+        'range': (0.0, None)})
+    normal_weight: float = field(default=0.05, metadata={
+        'doc': 'weight of the normal relationship n_after . (r + J r) = 0',
+        'range': (0.0, None)})
+    dilation_weight: float = field(default=1.0, metadata={
+        'doc': 'weight of the modulus-of-dilation relationship', 'range': (0.0, None)})
+    dilation_target: str = field(default='curvature', metadata={
+        'doc': 'observed dilation: curvature (K/K\' where reliable, else 1) or isometric (1)',
+        'choices': _DILATION_TARGETS})
+    curvature_threshold: float = field(default=0.5, metadata={
+        'doc': '|K| (in units of 1/size^2) above which curvature gives the dilation',
+        'range': (0.0, None)})
+    symmetric: bool = field(default=True, metadata={
+        'doc': 'also match after-surface points to the moved before-surface'})
+    outlier_factor: float = field(default=3.0, metadata={
+        'doc': 'reject pairs farther than this multiple of the median pair distance',
+        'range': (1.0, None)})
+    k_neighbors: int = field(default=20, metadata={
+        'doc': 'neighbours of the local quadric fits (principal frames)', 'range': (6, 200)})
+    affine: bool = field(default=False, metadata={
+        'doc': 'add an affine part A x + t to the RBF field (off: it favours a squeezed '
+               'local minimum under large bending)'})
+    prealign: bool = field(default=False, metadata={
+        'doc': 'rigidly pre-align before to after with the core ICP first'})
+    seed: int = field(default=0, metadata={
+        'doc': 'seed of the random subsets', 'range': (0, None)})
+
+    def __post_init__(self) -> None:
+        check_range('motion', self)
+
+    # --------------------------------------------------------------- schema helpers
+    @classmethod
+    def specs(cls) -> List[Any]:
+        """Flat parameters ``motion.<field>`` as :class:`rangereg_ros.core.config.ParamSpec`."""
+        from .config import ParamSpec
+        default = cls()
+        hints = typing.get_type_hints(cls)
+        out = []
+        for f in dataclasses.fields(cls):
+            md = f.metadata
+            out.append(ParamSpec(
+                name=f'motion.{f.name}', type=hints[f.name], default=getattr(default, f.name),
+                doc=md.get('doc', ''), range=md.get('range'),
+                choices=tuple(md['choices']) if 'choices' in md else None))
+        return out
+
+    def to_dict(self) -> Dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def flatten(self) -> Dict[str, Any]:
+        """``{'motion.<field>': value}``, the ROS parameter names."""
+        return {f'motion.{k}': v for k, v in self.to_dict().items()}
+
+    @classmethod
+    def from_dict(cls, values: Optional[Dict[str, Any]] = None) -> 'MotionConfig':
+        """Build from ``{'sigma': ...}``, ``{'motion': {...}}`` or ``{'motion.sigma': ...}``."""
+        return cls().with_overrides(values or {})
+
+    def with_overrides(self, values: Dict[str, Any]) -> 'MotionConfig':
+        """Return a validated copy with (flat or nested, ``motion.``-prefixed or not) values."""
+        if not isinstance(values, dict):
+            raise ConfigError(f'motion configuration must be a mapping, got '
+                              f'{type(values).__name__}')
+        flat: Dict[str, Any] = {}
+        for k, v in values.items():
+            if k == 'motion' and isinstance(v, dict):
+                flat.update(v)
+            elif isinstance(k, str) and k.startswith('motion.'):
+                flat[k[len('motion.'):]] = v
+            else:
+                flat[k] = v
+        hints = typing.get_type_hints(type(self))
+        names = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(flat) - names)
+        if unknown:
+            raise ConfigError(f'unknown motion parameter(s) '
+                              f'{", ".join("motion." + str(u) for u in unknown)}; known: '
+                              f'{", ".join(sorted(names))}')
+        kw = {k: _coerce(f'motion.{k}', v, hints[k]) for k, v in flat.items()}
+        try:
+            return dataclasses.replace(self, **kw)
+        except (TypeError, ValueError) as err:
+            if isinstance(err, ConfigError):
+                raise
+            raise ConfigError(f'motion: {err}') from None
+
+
+def _coerce(name: str, value: Any, tp: type) -> Any:
+    """Strictly coerce a YAML / CLI / ROS value to ``tp`` or raise ConfigError."""
+    if tp is bool:
+        if isinstance(value, (bool, np.bool_)):
+            return bool(value)
+        if isinstance(value, str) and value.lower() in ('true', 'false', '1', '0'):
+            return value.lower() in ('true', '1')
+        raise ConfigError(f'{name} expects a bool, got {value!r}')
+    if tp is int:
+        if isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_)):
+            return int(value)
+        if isinstance(value, str):
+            try:
+                return int(value)
+            except ValueError:
+                pass
+        raise ConfigError(f'{name} expects an integer, got {value!r}')
+    if tp is float:
+        if isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
+                value, (bool, np.bool_)):
+            v = float(value)
+        elif isinstance(value, str):
+            try:
+                v = float(value)
+            except ValueError:
+                raise ConfigError(f'{name} expects a number, got {value!r}') from None
+        else:
+            raise ConfigError(f'{name} expects a number, got {value!r}')
+        if not np.isfinite(v):
+            raise ConfigError(f'{name} must be finite, got {value!r}')
+        return v
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise ConfigError(f'{name} expects a string, got {value!r}')
+    return value
+
+
+# --------------------------------------------------------------------------- results
+@dataclass
+class MotionResult:
+    """Per-point motion of the before-surface (all arrays have N rows, SI units).
+
+    ``displacement`` is the total motion (rigid pre-alignment included); ``matched`` the
+    closest after-surface point to the moved point and ``matched_index`` its row;
+    ``residual`` the distance of the moved point to the after-surface along the matched
+    point's normal [m]; ``normals``/``r1``/``r2``/``k1``/``k2`` the principal frame and
+    curvatures of the before-surface; ``dilation`` the modulus of dilation (area ratio,
+    1 = no stretch); ``divergence`` the surface divergence of the motion (``dilation - 1``
+    to first order); ``normal_residual`` the angle [rad] between the normal predicted by
+    the motion gradient and the after-surface normal at the matched point.
+    """
+
+    points: Points
+    displacement: Points
+    matched: Points
+    matched_index: IntArray
+    residual: FloatArray
+    normals: Points
+    r1: Points
+    r2: Points
+    k1: FloatArray
+    k2: FloatArray
+    dilation: FloatArray
+    divergence: FloatArray
+    normal_residual: FloatArray
+    method: str = 'full'
+    iterations: int = 0
+    converged: bool = False
+    T_after_before: FloatArray = dataclasses.field(default_factory=lambda: np.eye(4))
+    time_s: float = 0.0
+    num_centres: int = 0
+    sigma: float = 0.0
+
+    @property
+    def magnitude(self) -> FloatArray:
+        return np.linalg.norm(self.displacement, axis=1)
+
+    @property
+    def moved(self) -> Points:
+        return self.points + self.displacement
+
+    def summary(self) -> Dict[str, Any]:
+        """JSON-ready summary (points, displacement, residual RMS, dilation range, time)."""
+        mag = self.magnitude
+        fin = np.isfinite(self.dilation)
+        return {
+            'points': int(self.points.shape[0]),
+            'method': self.method,
+            'mean_displacement': float(mag.mean()) if mag.size else 0.0,
+            'max_displacement': float(mag.max()) if mag.size else 0.0,
+            'residual_rms': float(np.sqrt(np.mean(self.residual ** 2)))
+            if self.residual.size else 0.0,
+            'dilation_min': float(self.dilation[fin].min()) if fin.any() else float('nan'),
+            'dilation_max': float(self.dilation[fin].max()) if fin.any() else float('nan'),
+            'normal_residual_mean_deg': float(np.degrees(np.mean(self.normal_residual)))
+            if self.normal_residual.size else 0.0,
+            'iterations': int(self.iterations),
+            'converged': bool(self.converged),
+            'centres': int(self.num_centres),
+            'sigma': float(self.sigma),
+            'time_s': float(self.time_s),
+        }
+
+    def fields(self) -> Dict[str, FloatArray]:
+        """Per-point arrays x, y, z, dx, dy, dz, magnitude, dilation, divergence."""
+        p, d = self.points, self.displacement
+        return {'x': p[:, 0], 'y': p[:, 1], 'z': p[:, 2],
+                'dx': d[:, 0], 'dy': d[:, 1], 'dz': d[:, 2], 'magnitude': self.magnitude,
+                'dilation': self.dilation, 'divergence': self.divergence}
+
+
+ProgressCallback = Callable[[Dict[str, Any]], None]
+
+
+# --------------------------------------------------------------------------- estimator
+class NonrigidMotion:
+    """Gaussian-RBF motion field between a before- and an after-surface.
+
+    scikit-learn style: ``__init__`` stores hyperparameters (a :class:`MotionConfig` and/or
+    keyword overrides), :meth:`fit` learns ``centres_``, ``weights_``, ``affine_``,
+    ``sigma_``, ``T_after_before_`` and ``result_`` (a :class:`MotionResult` for the
+    before-points). :meth:`predict` gives the displacement at any points.
+
+    Parameters
+    ----------
+    config : MotionConfig, dict or None
+    callback : callable, optional
+        Called after every iteration with a dict (``iteration``, ``iterations``, ``rms``,
+        ``smoothness``, ``moved``, ``elapsed_s``).
+    **overrides
+        Individual :class:`MotionConfig` fields.
+
+    References
+    ----------
+    Kambhamettu & Goldgof, "Curvature-based approach to point correspondence recovery in
+    conformal nonrigid motion", CVGIP: Image Understanding 60(1), 1994.
+    Laskov & Kambhamettu, "Curvature-based algorithms for nonrigid motion and
+    correspondence estimation", IEEE PAMI 25(10), 2003.
+    """
+
+    def __init__(self, config: Any = None, callback: Optional[ProgressCallback] = None,
+                 **overrides: Any) -> None:
+        self.config = config
+        self.callback = callback
+        self.overrides = overrides
+
+    # ---------------------------------------------------------------- helpers
+    def _config(self) -> MotionConfig:
+        cfg = self.config
+        if cfg is None:
+            cfg = MotionConfig()
+        elif isinstance(cfg, dict):
+            cfg = MotionConfig.from_dict(cfg)
+        elif not isinstance(cfg, MotionConfig):
+            raise ConfigError(f'config must be a MotionConfig or a dict, got '
+                              f'{type(cfg).__name__}')
+        return cfg.with_overrides(self.overrides) if self.overrides else cfg
+
+    def _basis(self, xn: FloatArray, dirs: Tuple[FloatArray, ...] = ()
+               ) -> Tuple[FloatArray, List[FloatArray]]:
+        """Basis values (n, K) at normalised points and their derivatives along ``dirs``."""
+        diff = xn[:, None, :] - self._cn[None, :, :]
+        phi = np.exp(-np.einsum('nmi,nmi->nm', diff, diff) * (0.5 / self._sn ** 2))
+        n = xn.shape[0]
+        if self._affine:
+            b = np.hstack([phi, xn, np.ones((n, 1))])
+        else:
+            b = phi
+        ders = []
+        for r in dirs:
+            g = phi * (-np.einsum('nmi,ni->nm', diff, r) / self._sn ** 2)
+            if self._affine:
+                g = np.hstack([g, r, np.zeros((n, 1))])
+            ders.append(g)
+        return b, ders
+
+    def _field_n(self, xn: FloatArray) -> FloatArray:
+        """Normalised displacement at normalised points, chunked."""
+        out = np.empty_like(xn)
+        for s in range(0, xn.shape[0], _CHUNK):
+            b, _ = self._basis(xn[s:s + _CHUNK])
+            out[s:s + _CHUNK] = b @ self._theta
+        return out
+
+    # ---------------------------------------------------------------- fitting
+    def fit(self, before, after, correspondences=None) -> 'NonrigidMotion':
+        """Estimate the motion field taking ``before`` onto ``after``.
+
+        Parameters
+        ----------
+        before, after : (N, 3), (M, 3) arrays
+            The surfaces [m]; they may be sampled independently.
+        correspondences : (K, 2) int array, 'rows' or None
+            Known pairs (before row, after row); ``'rows'`` pairs row i with row i. With
+            none, correspondences are found and refined by closest points (both ways).
+        """
+        t0 = time.perf_counter()
+        cfg = self._config()
+        before = _check_surface(before, 'before', cfg.k_neighbors)
+        after = _check_surface(after, 'after', cfg.k_neighbors)
+        pairs = _check_pairs(correspondences, before.shape[0], after.shape[0])
+        rng = np.random.default_rng(cfg.seed)
+        self.config_ = cfg
+
+        # Rigid pre-alignment (core ICP), then everything in a normalised frame.
+        T = np.eye(4)
+        if cfg.prealign:
+            T = _prealign(before, after, pairs)
+        self.T_after_before_ = T
+        aligned = before @ T[:3, :3].T + T[:3, 3]
+        mu = aligned.mean(axis=0)
+        scale = float(np.sqrt(np.mean(np.sum((aligned - mu) ** 2, axis=1))))
+        if not scale > 0:
+            raise ValueError('`before` has zero extent')
+        self._mu, self._scale = mu, scale
+        bn = (aligned - mu) / scale
+        an = (after - mu) / scale
+
+        # Surface geometry and the RBF centres (farthest-point subset).
+        b_tree, a_tree = cKDTree(bn), cKDTree(an)
+        nb, na = bn.shape[0], an.shape[0]
+        fit_b = _subset(rng, nb, cfg.max_fit_points)
+        fit_a = _subset(rng, na, cfg.max_fit_points)
+        a_normals = np.full((na, 3), np.nan)
+        a_gauss = np.full(na, np.nan)
+
+        def after_frames(idx: IntArray) -> Tuple[FloatArray, FloatArray]:
+            """After-surface normals and Gaussian curvatures, computed once per row."""
+            need = np.unique(idx[np.isnan(a_gauss[idx])])
+            if need.size:
+                fr = principal_frames(an, cfg.k_neighbors, query=need, tree=a_tree)
+                a_normals[need] = fr.normals
+                a_gauss[need] = fr.gaussian_curvature
+            return a_normals[idx], a_gauss[idx]
+
+        centres_idx = _farthest_points(bn, cfg.max_centres, rng)
+        self._cn = bn[centres_idx]
+        if cfg.sigma > 0:
+            self._sn = cfg.sigma / scale
+        else:
+            d, _ = cKDTree(self._cn).query(self._cn, k=2)
+            self._sn = cfg.sigma_factor * float(np.mean(d[:, 1]))
+        self._affine = cfg.affine
+        M = self._cn.shape[0]
+        K = M + (4 if cfg.affine else 0)
+        self._theta = np.zeros((K, 3))
+        diffc = self._cn[:, None, :] - self._cn[None, :, :]
+        Gcc = np.exp(-np.sum(diffc ** 2, axis=2) * (0.5 / self._sn ** 2))
+
+        # Fixed quantities at the before fit points (or at the given pairs).
+        pairs_fit = None
+        if pairs is not None:
+            pairs_fit = pairs[_subset(rng, pairs.shape[0], cfg.max_fit_points)]
+            fit_b = pairs_fit[:, 0]
+        fb = principal_frames(bn, cfg.k_neighbors, query=fit_b, tree=b_tree)
+        pb = bn[fit_b]
+        Bb, (G1, G2) = self._basis(pb, (fb.r1, fb.r2))
+        kb = fb.k1 * fb.k2
+
+        history = []
+        converged = False
+        prev = pb.copy()
+        n_iter = cfg.iterations if pairs is None else min(cfg.iterations, 10)
+        it = 0
+        for it in range(n_iter):
+            lam = _annealed(cfg, it)
+            moved = pb + Bb @ self._theta
+            # -- correspondences
+            if pairs is None:
+                d, qi = a_tree.query(moved)
+            else:
+                qi = pairs_fit[:, 1]
+                d = np.linalg.norm(moved - an[qi], axis=1)
+            keep = d <= cfg.outlier_factor * max(float(np.median(d)), 1e-12) + 1e-12
+            if pairs is not None:
+                keep[:] = True
+            if keep.sum() < 4:
+                raise RegistrationError(f'only {int(keep.sum())} correspondences left; '
+                                        'the surfaces do not overlap')
+            q = an[qi]
+            n_after, k_after = after_frames(qi)
+            H = np.zeros((3 * K, 3 * K))
+            rhs = np.zeros(3 * K)
+            wk = keep / keep.sum()
+            # Closeness of corresponding points (forward).
+            _add_point_to_point(H, rhs, Bb, q - pb, cfg.point_weight * wk)
+            _add_kron(H, rhs, [(Bb, n_after)], np.einsum('ni,ni->n', n_after, q - pb),
+                      cfg.plane_weight * wk)
+            # Normal relationship.
+            if cfg.normal_weight > 0:
+                self._add_normal_terms(H, rhs, cfg, G1, G2, fb, n_after, wk)
+            # Modulus of dilation vs divergence.
+            if cfg.dilation_weight > 0:
+                delta_obs = np.ones(pb.shape[0])
+                if cfg.dilation_target == 'curvature':
+                    ok = ((np.abs(kb) > cfg.curvature_threshold)
+                          & (np.abs(k_after) > cfg.curvature_threshold)
+                          & (np.sign(kb) == np.sign(k_after)))
+                    delta_obs[ok] = np.clip(kb[ok] / k_after[ok], 0.5, 2.0)
+                self._add_dilation_terms(H, rhs, cfg, G1, G2, fb, delta_obs, wk)
+            # Closeness (reverse): after points to the moved before fit points.
+            if cfg.symmetric and pairs is None:
+                m_tree = cKDTree(moved)
+                qa = an[fit_a]
+                dr, bi = m_tree.query(qa)
+                keep_r = dr <= cfg.outlier_factor * max(float(np.median(dr)), 1e-12) + 1e-12
+                wr = keep_r / max(keep_r.sum(), 1)
+                n_a, _ = after_frames(fit_a)
+                Br = Bb[bi]
+                _add_point_to_point(H, rhs, Br, qa - pb[bi], cfg.point_weight * wr)
+                _add_kron(H, rhs, [(Br, n_a)], np.einsum('ni,ni->n', n_a, qa - pb[bi]),
+                          cfg.plane_weight * wr)
+            # Smoothness (RKHS norm of the RBF weights) and a tiny ridge on everything.
+            H4 = H.reshape(K, 3, K, 3)
+            for a in range(3):
+                H4[:M, a, :M, a] += lam * Gcc
+            H[np.diag_indices_from(H)] += 1e-9 * (1.0 + np.abs(np.diag(H)).max())
+            try:
+                sol = linalg.solve(H, rhs, assume_a='pos')
+            except (linalg.LinAlgError, ValueError):
+                sol = linalg.lstsq(H, rhs)[0]
+            self._theta = sol.reshape(K, 3)
+            moved_new = pb + Bb @ self._theta
+            step = float(np.max(np.linalg.norm(moved_new - prev, axis=1)))
+            prev = moved_new
+            rms = float(np.sqrt(np.mean(d[keep] ** 2)))
+            info = {'iteration': it + 1, 'iterations': n_iter, 'rms': rms * scale,
+                    'smoothness': lam, 'moved': step * scale, 'inliers': int(keep.sum()),
+                    'elapsed_s': time.perf_counter() - t0}
+            history.append(info)
+            if self.callback is not None:
+                self.callback(dict(info))
+            if it >= cfg.anneal_iterations and step < cfg.tolerance:
+                converged = True
+                break
+        self.n_iter_ = it + 1
+        self.converged_ = converged
+        self.history_ = history
+        self.sigma_ = self._sn * scale
+        self.centres_ = self._cn * scale + mu
+        theta = self._theta.copy()
+        self.weights_ = theta[:M] * scale          # metres
+        self.affine_ = None
+        if cfg.affine:
+            A = theta[M:M + 3].T                   # V_aff(xn) = A xn + t
+            t = theta[M + 3] * scale - A @ mu      # in metres, aligned frame
+            self.affine_ = (A, t)
+        self.result_ = self._evaluate(before, aligned, bn, an, a_tree, cfg, t0)
+        return self
+
+    def _add_normal_terms(self, H, rhs, cfg, G1, G2, fb, n_after, wk):
+        n_obs = n_after.copy()
+        if cfg.method == 'full':
+            # n'_obs . (r + J r) = 0: sign-invariant, exact for any motion.
+            m = n_obs
+        else:
+            # First order: n'_obs . r = -(n . J r), with n'_obs on n's side.
+            n_obs[np.einsum('ni,ni->n', n_obs, fb.normals) < 0] *= -1
+            m = fb.normals
+        for G, r in ((G1, fb.r1), (G2, fb.r2)):
+            _add_kron(H, rhs, [(G, m)], -np.einsum('ni,ni->n', n_obs, r),
+                      cfg.normal_weight * wk)
+
+    def _add_dilation_terms(self, H, rhs, cfg, G1, G2, fb, delta_obs, wk):
+        if cfg.method == 'full':
+            # Gauss-Newton on |X'_1 x X'_2| = delta_obs, linearised at the current field.
+            X1 = fb.r1 + G1 @ self._theta
+            X2 = fb.r2 + G2 @ self._theta
+            c = np.cross(X1, X2)
+            delta0 = np.linalg.norm(c, axis=1)
+            u = c / np.maximum(delta0, 1e-12)[:, None]
+            m1, m2 = np.cross(X2, u), np.cross(u, X1)
+            lin = (np.einsum('nk,ka,na->n', G1, self._theta, m1)
+                   + np.einsum('nk,ka,na->n', G2, self._theta, m2))
+            _add_kron(H, rhs, [(G1, m1), (G2, m2)], delta_obs - delta0 + lin,
+                      cfg.dilation_weight * wk)
+        else:
+            # Small deformation: delta ~ 1 + div V = 1 + r1.J r1 + r2.J r2.
+            _add_kron(H, rhs, [(G1, fb.r1), (G2, fb.r2)], delta_obs - 1.0,
+                      cfg.dilation_weight * wk)
+
+    def _evaluate(self, before, aligned, bn, an, a_tree, cfg, t0) -> MotionResult:
+        """Per-point outputs for every before-point, in chunks."""
+        n = bn.shape[0]
+        frames = principal_frames(bn, cfg.k_neighbors)
+        disp_n = np.empty((n, 3))
+        dil = np.empty(n)
+        div = np.empty(n)
+        pred_n = np.empty((n, 3))
+        for s in range(0, n, _CHUNK):
+            sl = slice(s, s + _CHUNK)
+            r1, r2 = frames.r1[sl], frames.r2[sl]
+            b, (g1, g2) = self._basis(bn[sl], (r1, r2))
+            disp_n[sl] = b @ self._theta
+            Jr1, Jr2 = g1 @ self._theta, g2 @ self._theta
+            c = np.cross(r1 + Jr1, r2 + Jr2)
+            dil[sl] = np.linalg.norm(c, axis=1)
+            div[sl] = np.einsum('ni,ni->n', r1, Jr1) + np.einsum('ni,ni->n', r2, Jr2)
+            pred_n[sl] = c / np.maximum(dil[sl], 1e-12)[:, None]
+        moved_n = bn + disp_n
+        _, qi = a_tree.query(moved_n)
+        n_after = np.empty((n, 3))
+        for s in range(0, n, _CHUNK * 4):
+            idx = qi[s:s + _CHUNK * 4]
+            uniq, inv = np.unique(idx, return_inverse=True)
+            fr = principal_frames(an, cfg.k_neighbors, query=uniq, tree=a_tree)
+            n_after[s:s + _CHUNK * 4] = fr.normals[inv.ravel()]
+        resid = np.abs(np.einsum('ni,ni->n', moved_n - an[qi], n_after)) * self._scale
+        cosang = np.abs(np.einsum('ni,ni->n', pred_n, n_after))
+        moved = moved_n * self._scale + self._mu
+        R = self.T_after_before_[:3, :3]
+        return MotionResult(
+            points=before, displacement=moved - before,
+            matched=an[qi] * self._scale + self._mu, matched_index=qi, residual=resid,
+            normals=frames.normals @ R, r1=frames.r1 @ R, r2=frames.r2 @ R,
+            k1=frames.k1 / self._scale, k2=frames.k2 / self._scale,
+            dilation=dil, divergence=div,
+            normal_residual=np.arccos(np.clip(cosang, 0.0, 1.0)),
+            method=cfg.method, iterations=self.n_iter_, converged=self.converged_,
+            T_after_before=self.T_after_before_, time_s=time.perf_counter() - t0,
+            num_centres=int(self._cn.shape[0]), sigma=float(self.sigma_))
+
+    # ---------------------------------------------------------------- prediction
+    def _check_fitted(self) -> None:
+        if not hasattr(self, '_theta') or not hasattr(self, 'result_'):
+            raise RuntimeError('NonrigidMotion is not fitted yet; call fit(before, after)')
+
+    def predict(self, points) -> Points:
+        """Displacement [m] at arbitrary points of the before-frame: ``after ~ x + predict(x)``."""
+        self._check_fitted()
+        x = np.asarray(points, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != 3:
+            raise ValueError(f'Expected `points` to have shape (N, 3), got {x.shape}')
+        T = self.T_after_before_
+        xa = x @ T[:3, :3].T + T[:3, 3]
+        return xa + self._field_n((xa - self._mu) / self._scale) * self._scale - x
+
+    def transform(self, points) -> Points:
+        """The moved points ``x + predict(x)``."""
+        return np.asarray(points, dtype=np.float64) + self.predict(points)
+
+    def fit_transform(self, before, after, correspondences=None) -> Points:
+        return self.fit(before, after, correspondences=correspondences).result_.moved
+
+
+def analyze_motion(before_points, after_points, config: Any = None,
+                   correspondences=None,
+                   callback: Optional[ProgressCallback] = None) -> MotionResult:
+    """One call: fit the motion of ``before_points`` onto ``after_points``.
+
+    ``config`` is a :class:`MotionConfig`, a dict of (``motion.``-prefixed or plain) field
+    values, or None for the defaults.
+    """
+    return NonrigidMotion(config, callback=callback).fit(
+        before_points, after_points, correspondences=correspondences).result_
+
+
+# --------------------------------------------------------------------------- internals
+def _annealed(cfg: MotionConfig, it: int) -> float:
+    """Geometric decay of the smoothness weight over the first anneal_iterations."""
+    if cfg.anneal_iterations <= 0 or it >= cfg.anneal_iterations or cfg.smoothness_start <= 0:
+        return cfg.smoothness
+    lo, hi = max(cfg.smoothness, 1e-12), max(cfg.smoothness_start, cfg.smoothness, 1e-12)
+    f = it / cfg.anneal_iterations
+    return float(hi * (lo / hi) ** f)
+
+
+def _add_point_to_point(H, rhs, B, target, w) -> None:
+    """sum_i w_i |Theta^T b_i - target_i|^2: the same (K x K) Gram on each axis."""
+    K = B.shape[1]
+    Bw = B * w[:, None]
+    gram = Bw.T @ B
+    H4 = H.reshape(K, 3, K, 3)
+    for a in range(3):
+        H4[:, a, :, a] += gram
+    rhs.reshape(K, 3)[:] += Bw.T @ target
+
+
+def _add_kron(H, rhs, terms, target, w) -> None:
+    """sum_i w_i (sum_p kron(g_pi, m_pi) . vec(Theta) - target_i)^2 with dense rows."""
+    n, K = terms[0][0].shape
+    rows = np.zeros((n, K, 3))
+    for g, m in terms:
+        rows += g[:, :, None] * m[:, None, :]
+    rows = rows.reshape(n, 3 * K)
+    rw = rows * w[:, None]
+    H += rw.T @ rows
+    rhs += rw.T @ target
+
+
+def _check_surface(points, name: str, k: int) -> Points:
+    a = np.asarray(points, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f'Expected `{name}` to have shape (N, 3), got {a.shape}')
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f'`{name}` contains NaN or infinite values')
+    if a.shape[0] < max(k, 10):
+        raise ValueError(f'`{name}` has {a.shape[0]} points; at least {max(k, 10)} are needed '
+                         f'(k_neighbors={k})')
+    return a
+
+
+def _check_pairs(pairs, nb: int, na: int) -> Optional[IntArray]:
+    if pairs is None:
+        return None
+    if isinstance(pairs, str):
+        if pairs != 'rows':
+            raise ValueError(f"correspondences must be a (K, 2) index array or 'rows', "
+                             f'got {pairs!r}')
+        if nb != na:
+            raise ValueError(f"correspondences='rows' needs surfaces of equal size, got "
+                             f'{nb} and {na} points')
+        return np.repeat(np.arange(nb)[:, None], 2, axis=1)
+    p = np.asarray(pairs)
+    if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] == 0:
+        raise ValueError(f'Expected `correspondences` to have shape (K, 2), got {p.shape}')
+    if p.dtype.kind == 'f':
+        if not np.all(np.isfinite(p)) or np.any(p != np.round(p)):
+            raise ValueError('`correspondences` must hold integer row indices')
+    elif p.dtype.kind not in 'iu':
+        raise ValueError(f'`correspondences` must hold integer row indices, got {p.dtype}')
+    p = p.astype(np.intp)
+    if p.min() < 0 or p[:, 0].max() >= nb or p[:, 1].max() >= na:
+        raise ValueError(f'`correspondences` indices out of range (before has {nb} points, '
+                         f'after {na})')
+    if p.shape[0] < 4:
+        raise ValueError(f'need at least 4 correspondences, got {p.shape[0]}')
+    return p
+
+
+def _subset(rng: np.random.Generator, n: int, k: int) -> IntArray:
+    if n <= k:
+        return np.arange(n)
+    return np.sort(rng.choice(n, size=k, replace=False))
+
+
+def _farthest_points(x: FloatArray, m: int, rng: np.random.Generator) -> IntArray:
+    """Farthest-point sampling (on a random subset of at most 20000 points)."""
+    pool = _subset(rng, x.shape[0], 20000)
+    xp = x[pool]
+    m = min(m, xp.shape[0])
+    chosen = np.empty(m, dtype=np.intp)
+    chosen[0] = int(np.argmin(np.sum((xp - xp.mean(axis=0)) ** 2, axis=1)))
+    dist = np.sum((xp - xp[chosen[0]]) ** 2, axis=1)
+    for i in range(1, m):
+        chosen[i] = int(np.argmax(dist))
+        dist = np.minimum(dist, np.sum((xp - xp[chosen[i]]) ** 2, axis=1))
+    return pool[chosen]
+
+
+def _prealign(before: Points, after: Points, pairs: Optional[IntArray]) -> FloatArray:
+    """T_after_before by the core ICP (or by Kabsch/Umeyama on known pairs)."""
+    if pairs is not None:
+        src, dst = before[pairs[:, 0]], after[pairs[:, 1]]
+        ms, md = src.mean(axis=0), dst.mean(axis=0)
+        U, _, Vt = np.linalg.svd((src - ms).T @ (dst - md))
+        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+        R = Vt.T @ D @ U.T
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, md - R @ ms
+        return T
+    try:
+        from .icp import register
+    except ImportError as err:
+        raise RegistrationError(f'prealign needs rangereg_ros.core.icp ({err})') from None
+    result = register(before, after)
+    return np.asarray(result.T_target_source, dtype=np.float64)
