@@ -29,6 +29,7 @@ class InputScan:
     points: np.ndarray
     times: Optional[np.ndarray]
     name: str
+    error: str = ''          # set (points empty) when the scan could not be read
 
 
 @dataclass
@@ -138,7 +139,8 @@ def folder_scans(folder: Path, scan_rate: float, on_skip: Callable[[str], None]
             try:
                 cloud = read_cloud(f)
             except (FileFormatError, OSError, ValueError) as err:
-                on_skip(f'{f.name}: {err}; skipped')
+                yield InputScan(i, i / scan_rate, np.zeros((0, 3)), None, f.name,
+                                error=f'{f.name}: {err}; skipped')
                 continue
             times = None
             for name in ('time', 't', 'timestamp'):
@@ -198,6 +200,10 @@ def run_pipeline(scans: Iterable[InputScan], configs, crosscheck: bool = False,
         if limit and out.total_input >= limit:
             break
         out.total_input += 1
+        if scan.error:
+            out.skipped.append(scan.error)
+            on_skip(scan.error)
+            continue
         t0 = time.perf_counter()
         try:
             res = pipe.process(scan.points, scan.stamp_s, times=scan.times)
