@@ -180,8 +180,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     ap.add_argument('--frames', type=int, default=30)
     ap.add_argument('--scene', default='street')
     ap.add_argument('--sensor', default='vlp16')
-    ap.add_argument('--rate', type=float, default=0.25,
-                    help='playback speed factor (the node must keep up; default 0.25)')
+    ap.add_argument('--rate', type=float, default=0.2,
+                    help='playback speed factor (the node must keep up; default 0.2)')
     ap.add_argument('--out', default='out/demo', help='folder for the bag, trajectories, plot')
     args = ap.parse_args(argv)
     t_start = time.monotonic()
