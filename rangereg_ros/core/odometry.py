@@ -269,11 +269,23 @@ def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
 
 
 def first_per_voxel(points: np.ndarray, voxel_size: float) -> np.ndarray:
-    """Indices (sorted) of the first point in each voxel."""
+    """Indices (sorted) of one point in each voxel."""
     if points.shape[0] == 0:
         return np.zeros(0, dtype=np.intp)
-    _, idx = np.unique(voxel_keys(points, voxel_size), return_index=True)
-    return np.sort(idx)
+    keys = voxel_keys(points, voxel_size)
+    order = np.argsort(keys)            # not stable: any point may represent its voxel
+    sk = keys[order]
+    head = np.ones(sk.shape[0], dtype=bool)
+    head[1:] = sk[1:] != sk[:-1]
+    return np.sort(order[head])
+
+
+def _rank_in_group(sorted_keys: np.ndarray) -> np.ndarray:
+    """0, 1, 2 ... within each run of equal sorted keys."""
+    n = sorted_keys.shape[0]
+    head = np.ones(n, dtype=bool)
+    head[1:] = sorted_keys[1:] != sorted_keys[:-1]
+    return np.arange(n) - np.maximum.accumulate(np.where(head, np.arange(n), 0))
 
 
 class VoxelMap:
@@ -302,19 +314,22 @@ class VoxelMap:
         cfg = self.config
         thin = first_per_voxel(points_odom, cfg.insert_fraction * cfg.voxel_size)
         new = points_odom[thin]
-        pts = np.concatenate([self.points, new])
-        keys = np.concatenate([self._keys, voxel_keys(new, cfg.voxel_size)])
-        # rank of each point within its voxel, in insertion order (stable sort)
-        order = np.argsort(keys, kind='stable')
-        sk = keys[order]
-        start = np.ones(sk.shape[0], dtype=bool)
-        start[1:] = sk[1:] != sk[:-1]
-        group_start = np.maximum.accumulate(np.where(start, np.arange(sk.shape[0]), 0))
-        rank = np.empty_like(order)
-        rank[order] = np.arange(sk.shape[0]) - group_start
-        keep = rank < cfg.points_per_voxel
+        new_keys = voxel_keys(new, cfg.voxel_size)
+        # existing points keep their voxel; new ones fill what is left of points_per_voxel
+        uniq, counts = np.unique(self._keys, return_counts=True)
+        order = np.argsort(new_keys)
+        sk = new_keys[order]
+        if uniq.shape[0]:
+            pos = np.minimum(np.searchsorted(uniq, sk), uniq.shape[0] - 1)
+            have = np.where(uniq[pos] == sk, counts[pos], 0)
+        else:
+            have = np.zeros(sk.shape[0], dtype=np.int64)
+        accept = np.zeros(new.shape[0], dtype=bool)
+        accept[order] = have + _rank_in_group(sk) < cfg.points_per_voxel
+        pts = np.concatenate([self.points, new[accept]])
+        keys = np.concatenate([self._keys, new_keys[accept]])
         d2 = np.einsum('ij,ij->i', pts - origin, pts - origin)
-        keep &= d2 <= cfg.max_range ** 2
+        keep = d2 <= cfg.max_range ** 2
         pts, keys = pts[keep], keys[keep]
         if pts.shape[0] > cfg.max_points:
             pts, keys = pts[-cfg.max_points:], keys[-cfg.max_points:]

@@ -1,0 +1,226 @@
+"""Throughput of the scan_aligner node across processes (issue 3).
+
+This process publishes simulated 120,000-point clouds of a street canyon (ground, two facades
+with recesses, poles) at 10 Hz, stamped with the wall clock, to a ``scan_aligner`` started as
+a separate process, and records its ``~/pose`` and ``/diagnostics``. It prints the counts
+(published, received by the node, processed, skipped), end-to-end latency (pose arrival minus
+scan stamp: transport + decoding + alignment + publishing), the node's resident memory (peak
+and its drift over the run), and the trajectory error against the simulated ground truth.
+
+    python bench/node_throughput.py [--duration 60] [--rate 10] [--points 120000]
+        [--params-file config/node_default.yaml] [--set key:=value ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+class Street:
+    """A straight street canyon along x; the sensor drives along it at 1.73 m height."""
+
+    def __init__(self, seed: int = 0) -> None:
+        rng = np.random.default_rng(seed)
+        self.recess = np.sort(rng.uniform(-50, 250, (60, 1)), axis=0) + [[0.0, 3.0]]
+        self.poles = np.column_stack([rng.uniform(-50, 250, 40),
+                                      rng.choice([-6.5, 6.5], 40) + rng.normal(0, 0.3, 40)])
+        self.rng = np.random.default_rng(seed + 1)
+
+    def pose(self, t: float) -> np.ndarray:
+        """T_world_sensor at time t: 1 m/s forward with a gentle weave."""
+        from rangereg_ros.core.odometry import pose_from_xyzrpy
+        return pose_from_xyzrpy([1.0 * t, 0.5 * np.sin(0.2 * t), 1.73, 0.0, 0.0,
+                                 0.1 * np.cos(0.2 * t)])
+
+    def scan(self, T_world_sensor: np.ndarray, n: int, max_range: float = 40.0) -> np.ndarray:
+        """n points on the scene within max_range of the sensor, in the sensor frame."""
+        u = self.rng.uniform
+        sx = T_world_sensor[0, 3]
+        ng, nf = int(0.4 * n), int(0.45 * n)
+        npole = n - ng - nf
+        ground = np.column_stack([u(sx - max_range, sx + max_range, ng), u(-8, 8, ng),
+                                  np.zeros(ng)])
+        fx = u(sx - max_range, sx + max_range, nf)
+        side = np.where(u(0, 1, nf) < 0.5, -8.0, 8.0)
+        inside = ((fx[:, None] > self.recess[:, 0]) & (fx[:, None] < self.recess[:, 1])).any(1)
+        facade = np.column_stack([fx, side + np.sign(side) * 0.6 * inside, u(0, 12, nf)])
+        near = self.poles[np.abs(self.poles[:, 0] - sx) < max_range]
+        k = self.rng.integers(0, len(near), npole)
+        a = u(0, 2 * np.pi, npole)
+        poles = np.column_stack([near[k, 0] + 0.2 * np.cos(a), near[k, 1] + 0.2 * np.sin(a),
+                                 u(0, 5, npole)])
+        world = np.concatenate([ground, facade, poles])
+        R, t = T_world_sensor[:3, :3], T_world_sensor[:3, 3]
+        pts = (world - t) @ R
+        return pts + self.rng.normal(0, 0.01, pts.shape)
+
+
+def rss_kib(pid: int, key: str = 'VmRSS') -> int:
+    try:
+        for line in Path(f'/proc/{pid}/status').read_text().splitlines():
+            if line.startswith(key + ':'):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return 0
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--duration', type=float, default=60.0)
+    ap.add_argument('--rate', type=float, default=10.0)
+    ap.add_argument('--points', type=int, default=120000)
+    ap.add_argument('--params-file', default=str(REPO / 'config' / 'node_default.yaml'))
+    ap.add_argument('--set', action='append', default=[], metavar='KEY:=VALUE')
+    args = ap.parse_args()
+
+    env = dict(os.environ)
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    env.setdefault('ROS_DOMAIN_ID', str(1 + os.getpid() % 100))
+    env.setdefault('FASTRTPS_DEFAULT_PROFILES_FILE',
+                   str(REPO / 'config' / 'fastdds_large_clouds.xml'))
+    env['PYTHONPATH'] = str(REPO) + os.pathsep + env.get('PYTHONPATH', '')
+    os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID',
+                                           'FASTRTPS_DEFAULT_PROFILES_FILE')})
+    cmd = [sys.executable, '-m', 'rangereg_ros.ros.scan_aligner', '--ros-args',
+           '--params-file', args.params_file, '-p', 'diagnostics.period:=0.5',
+           '-r', '__ns:=/bench']
+    for kv in args.set:
+        cmd += ['-p', kv]
+    node_proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL,
+                                 stderr=subprocess.PIPE, text=True)
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import qos_profile_sensor_data
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import PoseStamped
+    from sensor_msgs.msg import PointCloud2
+    from std_msgs.msg import Header
+    from rangereg_ros.core.geometry import invert, transform_error
+    from rangereg_ros.ros import conversions
+
+    rclpy.init()
+    node = rclpy.create_node('throughput_publisher', start_parameter_services=False)
+    pub = node.create_publisher(PointCloud2, '/bench/points', qos_profile_sensor_data)
+    latencies, poses, diag = [], {}, {}
+
+    def on_pose(msg: PoseStamped) -> None:
+        stamp = conversions.stamp_to_sec(msg.header.stamp)
+        latencies.append(time.time() - stamp)
+        poses[round(stamp, 9)] = conversions.pose_to_matrix(msg.pose)
+
+    def on_diag(msg: DiagnosticArray) -> None:
+        for st in msg.status:
+            if 'scan alignment' in st.name:
+                diag.update({kv.key: kv.value for kv in st.values})
+
+    node.create_subscription(PoseStamped, '/bench/scan_aligner/pose', on_pose, 50)
+    node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 50)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    deadline = time.monotonic() + 60
+    while (pub.get_subscription_count() == 0
+           or node.count_publishers('/bench/scan_aligner/pose') == 0):
+        executor.spin_once(timeout_sec=0.1)
+        if time.monotonic() > deadline or node_proc.poll() is not None:
+            print('scan_aligner did not start:', node_proc.stderr.read() if
+                  node_proc.poll() is not None else 'timeout', file=sys.stderr)
+            node_proc.kill()
+            return 1
+    time.sleep(1.0)    # let discovery settle so the first clouds are not lost
+
+    street = Street()
+    truth = {}
+    published = [0]
+    mem = []
+    stop = threading.Event()
+
+    def publish_loop() -> None:
+        period = 1.0 / args.rate
+        n_total = int(round(args.duration * args.rate))
+        t0 = time.monotonic()
+        nxt = street.scan(street.pose(0.0), args.points)
+        for i in range(n_total):
+            sim_t = i * period
+            T = street.pose(sim_t)
+            pts = nxt
+            target = t0 + i * period
+            while time.monotonic() < target:
+                time.sleep(min(0.002, target - time.monotonic()))
+            stamp = time.time()
+            h = Header(frame_id='lidar')
+            h.stamp = conversions.sec_to_stamp(stamp)
+            truth[round(conversions.stamp_to_sec(h.stamp), 9)] = T
+            pub.publish(conversions.points_to_cloud(pts, h))
+            published[0] += 1
+            if i % int(args.rate) == 0:
+                mem.append((time.monotonic() - t0, rss_kib(node_proc.pid)))
+            if i + 1 < n_total:
+                nxt = street.scan(street.pose(sim_t + period), args.points)
+        stop.set()
+
+    th = threading.Thread(target=publish_loop, daemon=True)
+    th.start()
+    while not stop.is_set():
+        executor.spin_once(timeout_sec=0.05)
+    end = time.monotonic() + 5.0          # drain the last poses and diagnostics
+    while time.monotonic() < end:
+        executor.spin_once(timeout_sec=0.05)
+    peak = rss_kib(node_proc.pid, 'VmHWM')
+    node_proc.send_signal(signal.SIGINT)
+    try:
+        node_proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        node_proc.kill()
+    executor.shutdown()
+    node.destroy_node()
+    rclpy.try_shutdown()
+
+    lat = np.array(latencies) * 1e3
+    print(f'clouds: {args.points} points ({args.points * 12 / 1e6:.2f} MB, x, y, z float32), '
+          f'{args.rate:g} Hz for {args.duration:g} s; node params: {args.params_file} '
+          f'{" ".join(args.set)}')
+    print(f'published {published[0]}  received by node {diag.get("received", "?")}  '
+          f'processed {diag.get("processed", "?")}  skipped {diag.get("skipped", "?")}  '
+          f'dropped invalid {diag.get("dropped_invalid", "?")}  failed {diag.get("failed", "?")}'
+          f'  poses back {len(poses)}')
+    if lat.size:
+        print(f'end-to-end latency ms: p50 {np.percentile(lat, 50):.1f}  '
+              f'p95 {np.percentile(lat, 95):.1f}  max {lat.max():.1f}')
+    if 'processing_time_ms' in diag:
+        print(f'node processing time of the last scan: {float(diag["processing_time_ms"]):.1f}'
+              f' ms (register {float(diag["register_time_ms"]):.1f} ms), map points '
+              f'{diag.get("map_points")}')
+    if mem:
+        m = np.array(mem, dtype=float)
+        first = m[m[:, 0] <= m[-1, 0] * 0.25, 1].mean() / 1024
+        last = m[m[:, 0] >= m[-1, 0] * 0.75, 1].mean() / 1024
+        print(f'node memory: peak RSS {peak / 1024:.0f} MiB; mean RSS first quarter '
+              f'{first:.0f} MiB, last quarter {last:.0f} MiB')
+    common = sorted(set(poses) & {round(k, 9) for k in truth})
+    if len(common) >= 2:
+        T0 = truth[common[0]]
+        P0 = poses[common[0]]
+        errs = [transform_error(invert(P0) @ poses[s], invert(T0) @ truth[s])[0]
+                for s in common]
+        dist = np.linalg.norm(truth[common[-1]][:3, 3] - T0[:3, 3])
+        print(f'trajectory: {len(common)} poses over {dist:.1f} m, final error '
+              f'{errs[-1]:.3f} m, max {max(errs):.3f} m')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
