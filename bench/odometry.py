@@ -1,0 +1,132 @@
+"""LiDAR odometry benchmark: our presets and kiss-icp over the same sequences, in one run.
+
+Sequences: simulated street and indoor (VLP-16; static scans and scans swept while moving,
+with deskewing on for both methods), and the real outdoor pair in
+../shared/data/koide3_gicp_outdoor_pair (two scans; the reference T_target_source of
+small_gicp replaces drift). Prints per sequence and method: KITTI drift (% and deg/100 m;
+shorter segments when the run is under 100 m, as the evaluator says), ATE (aligned RMSE),
+milliseconds per scan and our time relative to kiss-icp's, measured in this process.
+
+Usage: python bench/odometry.py [--frames 120] [--presets default,point_to_plane]
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+import sys
+import time
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+DATA = REPO.parent / 'shared' / 'data'
+
+from rangereg_ros.cli.odometry import InputScan, node_configs, run_pipeline  # noqa: E402
+from rangereg_ros.core.geometry import transform_error  # noqa: E402
+from rangereg_ros.core.simulate import make_sequence  # noqa: E402
+from rangereg_ros.core.trajectory import evaluate, Trajectory  # noqa: E402
+
+SEQUENCES = [('street', False), ('street', True), ('indoor', False), ('indoor', True)]
+
+
+def simulated(scene: str, sweep: bool, frames: int):
+    seq = make_sequence(scene, 'vlp16', frames=frames, sweep=sweep, seed=0)
+    scans = [InputScan(s.index, s.stamp, s.points, s.times, str(s.index))
+             for s in seq.scans()]
+    stamps, poses = seq.ground_truth()
+    return scans, Trajectory(poses, stamps)
+
+
+def overrides(scene: str, sweep: bool):
+    o = {'max_range': 100.0 if scene == 'street' else 30.0}
+    if sweep:
+        o['deskew'] = True
+    return o
+
+
+def run_one(scans, preset: str, ovr, crosscheck: bool):
+    configs = node_configs(preset, ovr)
+    return run_pipeline(iter(scans), configs, crosscheck=crosscheck, on_skip=lambda m: None)
+
+
+def fmt_row(seq, method, ev_or_pair, ms, kiss_ms, n):
+    ratio = ms / kiss_ms if kiss_ms and np.isfinite(kiss_ms) else float('nan')
+    if isinstance(ev_or_pair, tuple):
+        dt, dr = ev_or_pair
+        return (f'{seq:<16} {method:<18} {n:>5} {"pair: %.3f m / %.3f deg" % (dt, dr):>28} '
+                f'{"":>10} {ms:>8.1f} {ratio:>6.2f}')
+    d = ev_or_pair.drift
+    return (f'{seq:<16} {method:<18} {n:>5} {d["translation_pct"]:>9.3f} % '
+            f'{d["rotation_deg_per_100m"]:>8.3f} d/100m {ev_or_pair.ate_aligned["rmse"]:>10.4f} '
+            f'{ms:>8.1f} {ratio:>6.2f}')
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--frames', type=int, default=120)
+    ap.add_argument('--presets', default='default,point_to_plane')
+    ap.add_argument('--sequences', default='all',
+                    help='comma list of street,street_swept,indoor,indoor_swept,outdoor_pair')
+    args = ap.parse_args()
+    presets = [p for p in args.presets.split(',') if p]
+    wanted = None if args.sequences == 'all' else set(args.sequences.split(','))
+    head = (f'{"sequence":<16} {"method":<18} {"scans":>5} {"drift":>11} {"rot. drift":>15} '
+            f'{"ATE [m]":>10} {"ms/scan":>8} {"ratio":>6}')
+    print(head)
+    print('-' * len(head))
+    notes = []
+    for scene, sweep in SEQUENCES:
+        name = scene + ('_swept' if sweep else '')
+        if wanted is not None and name not in wanted:
+            continue
+        t0 = time.monotonic()
+        scans, gt = simulated(scene, sweep, args.frames)
+        ovr = overrides(scene, sweep)
+        kiss = None
+        rows = []
+        for i, preset in enumerate(presets):
+            res = run_one(scans, preset, ovr, crosscheck=(i == 0))
+            est = Trajectory(np.array(res.poses), np.array(res.stamps))
+            if i == 0:
+                kiss = (Trajectory(np.array(res.kiss_poses), np.array(res.stamps)),
+                        res.kiss_ms_per_scan)
+            rows.append((preset, evaluate(est, gt), res.ms_per_scan, len(res.poses)))
+        kev = evaluate(kiss[0], gt)
+        for preset, ev, ms, n in rows:
+            print(fmt_row(name, preset, ev, ms, kiss[1], n))
+        print(fmt_row(name, 'kiss-icp', kev, kiss[1], kiss[1], len(kiss[0])))
+        notes.append(f'{name}: {rows[0][1].drift["note"]} ({time.monotonic() - t0:.0f} s)')
+        sys.stdout.flush()
+    if wanted is None or 'outdoor_pair' in wanted:
+        from rangereg_ros.core.io import read_cloud
+        d = DATA / 'koide3_gicp_outdoor_pair'
+        target = read_cloud(d / '251370668.pcd').points
+        source = read_cloud(d / '251371071.pcd').points
+        T_ref = np.loadtxt(d / 'T_target_source.txt')
+        scans = [InputScan(0, 0.0, target, None, 'target'),
+                 InputScan(1, 0.1, source, None, 'source')]
+        kiss = None
+        for i, preset in enumerate(presets):
+            res = run_one(scans, preset, {'max_range': 100.0}, crosscheck=(i == 0))
+            dt, dr = transform_error(res.poses[-1], T_ref)
+            if i == 0:
+                kdt, kdr = transform_error(res.kiss_poses[-1], T_ref)
+                kiss = ((kdt, np.degrees(kdr)), res.kiss_ms_per_scan)
+            print(fmt_row('outdoor_pair', preset, (dt, np.degrees(dr)), res.ms_per_scan,
+                          kiss[1], len(res.poses)))
+        print(fmt_row('outdoor_pair', 'kiss-icp', kiss[0], kiss[1], kiss[1], 2))
+        notes.append('outdoor_pair: error of the second pose vs small_gicp\'s reference '
+                     'T_target_source (not survey ground truth; it and fast_gicp\'s differ by '
+                     '1.9 cm / 0.23 deg)')
+    print()
+    print('ratio = ms/scan / kiss-icp ms/scan (same process, same scans). kiss-icp voxel = '
+          'max_range / 100.')
+    for n in notes:
+        print('note: ' + n)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
