@@ -440,7 +440,8 @@ def test_500k_point_cloud_is_aligned(make, rng):
 # --------------------------------------------------------------------------- real time
 def test_scans_arriving_faster_than_aligned_are_skipped_newest_first(make, rng):
     h = make(FAST + [Parameter('qos.depth', value=10)])
-    scans = [cloud(room_scan(i, rng), 5.0 + 0.1 * i) for i in range(6)]
+    # small steps, so that any subset of scans can be aligned without a velocity estimate
+    scans = [cloud(room_scan(0.3 * i, rng), 5.0 + 0.1 * i) for i in range(6)]
     for msg in scans:
         h.points_pub.publish(msg)
     h.spin_until(lambda: h.node.stats['received'] == 6)
@@ -451,7 +452,7 @@ def test_scans_arriving_faster_than_aligned_are_skipped_newest_first(make, rng):
     # the newest scan is never the one skipped
     assert conversions.stamp_to_sec(h.got['pose'][-1].header.stamp) == pytest.approx(5.5)
     assert_transform_close(conversions.pose_to_matrix(h.got['pose'][-1].pose),
-                           invert(sensor_pose(0)) @ sensor_pose(5), 0.02, 0.2)
+                           invert(sensor_pose(0)) @ sensor_pose(1.5), 0.01, 0.1)
 
 
 def test_use_sim_time_follows_clock(make, rng):
