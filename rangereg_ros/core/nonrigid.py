@@ -100,10 +100,12 @@ class MotionConfig:
     normal_weight: float = field(default=0.05, metadata={
         'doc': 'weight of the normal relationship n_after . (r + J r) = 0',
         'range': (0.0, None)})
-    dilation_weight: float = field(default=1.0, metadata={
-        'doc': 'weight of the modulus-of-dilation relationship', 'range': (0.0, None)})
+    dilation_weight: float = field(default=0.0, metadata={
+        'doc': 'weight of the modulus-of-dilation relationship (0: off; curvature-derived '
+               'stretch is too noisy on real scans)', 'range': (0.0, None)})
     dilation_target: str = field(default='curvature', metadata={
-        'doc': 'observed dilation: curvature (K/K\' where reliable, else 1) or isometric (1)',
+        'doc': 'observed dilation: curvature (K/K\' where both are reliable, no term '
+               'elsewhere) or isometric (1 everywhere, e.g. bending)',
         'choices': _DILATION_TARGETS})
     curvature_threshold: float = field(default=0.5, metadata={
         'doc': '|K| (in units of 1/size^2) above which curvature gives the dilation',
@@ -478,12 +480,17 @@ class NonrigidMotion:
             # Modulus of dilation vs divergence.
             if cfg.dilation_weight > 0:
                 delta_obs = np.ones(pb.shape[0])
+                wd = wk
                 if cfg.dilation_target == 'curvature':
+                    # Homothetic relation K' = K / delta where both curvatures are reliable;
+                    # elsewhere the curvature says nothing about the stretch (no term).
                     ok = ((np.abs(kb) > cfg.curvature_threshold)
                           & (np.abs(k_after) > cfg.curvature_threshold)
                           & (np.sign(kb) == np.sign(k_after)))
                     delta_obs[ok] = np.clip(kb[ok] / k_after[ok], 0.5, 2.0)
-                self._add_dilation_terms(H, rhs, cfg, G1, G2, fb, delta_obs, wk)
+                    wd = wk * ok
+                if wd.any():
+                    self._add_dilation_terms(H, rhs, cfg, G1, G2, fb, delta_obs, wd)
             # Closeness (reverse): after points to the moved before fit points.
             if cfg.symmetric and pairs is None:
                 m_tree = cKDTree(moved)
