@@ -13,7 +13,7 @@
     metric: plane_to_plane
     solver: gauss_newton
     features:
-      k_neighbors: 15
+      k_neighbors: 10
       covariance_epsilon: 1.0e-3
     convergence:
       max_iterations: 50

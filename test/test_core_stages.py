@@ -43,6 +43,8 @@ def _align(scans, overrides, trans_tol=0.01, rot_tol=0.2):
 @pytest.mark.parametrize('name', SAMPLERS.names())
 def test_every_sampler(scans, name):
     extra = {'sampling.random.ratio': 0.2} if name == 'random' else {}
+    if name not in ('voxel', 'all'):   # sparse samplers select source points (R-L 2001)
+        extra['sampling.apply_to'] = 'source'
     _align(scans, {'sampling.method': name, **extra})
 
 
@@ -68,8 +70,8 @@ def test_every_rejector(scans, name):
 
 
 def test_rejectors_combine_in_order(scans):
-    res = _align(scans, {'rejection.methods': ['max_distance', 'trimmed', 'one_to_one',
-                                                'inconsistent_pairs']})
+    chain = ['max_distance', 'trimmed', 'one_to_one', 'inconsistent_pairs']
+    res = _align(scans, {'rejection.methods': chain})
     single = _align(scans, {'rejection.methods': ['max_distance']})
     assert res.num_correspondences < single.num_correspondences
 

@@ -12,13 +12,11 @@ import importlib
 import sys
 from typing import List, Optional
 
+from rangereg_ros.cli import CliError
+
 SUBCOMMANDS = ['align', 'odometry', 'evaluate', 'simulate', 'play', 'motion']
 
 EXIT_USAGE = 2
-
-
-class CliError(Exception):
-    """A user-facing error: printed as one line, exit status 2."""
 
 
 def _load(name: str):

@@ -113,8 +113,9 @@ def _replace_dataclass(owner: str, obj: Any, values: Dict[str, Any]) -> Any:
     names = {f.name: f for f in dataclasses.fields(obj) if not f.metadata.get('internal')}
     unknown = set(values) - set(names)
     if unknown:
-        raise ConfigError(f'unknown parameter(s) {", ".join(sorted(owner + "." + u for u in unknown))}'
-                          f'; known: {", ".join(sorted(names)) or "none"}')
+        listed = ', '.join(sorted(f'{owner}.{u}' for u in unknown))
+        raise ConfigError(f'unknown parameter(s) {listed}; '
+                          f'known: {", ".join(sorted(names)) or "none"}')
     kw = {}
     for k, v in values.items():
         tp, elem = _field_type(type(obj), names[k])
@@ -228,7 +229,7 @@ class ConvergenceCriteria:
 class FeaturesConfig:
     """Local surface features: normals, curvature and covariances from k neighbours."""
 
-    k_neighbors: int = field(default=15, metadata={
+    k_neighbors: int = field(default=10, metadata={
         'doc': 'neighbours for normals, curvature and covariances', 'range': (3, 200)})
     covariance_epsilon: float = field(default=1.0e-3, metadata={
         'doc': 'plane_to_plane: covariance eigenvalue ratio along the normal (Segal 2009)',

@@ -169,7 +169,7 @@ def _planar_features(points: Points, idx, viewpoint) -> LocalFeatures:
 
 
 def regularized_covariances(features: LocalFeatures, epsilon: float) -> FloatArray:
-    """GICP plane-like covariances: eigenvalues replaced by (eps, 1, 1) (Segal 2009, Sec. III.B)."""
+    """GICP plane-like covariances: eigenvalues set to (eps, 1, 1) (Segal 2009, Sec. III.B)."""
     V = features.eigenvectors
     return np.matmul(V * np.array([epsilon, 1.0, 1.0]), V.transpose(0, 2, 1))
 

@@ -16,9 +16,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .config import load_config, RegistrationConfig
-from .geometry import (estimate_features, project_planar, regularized_covariances,
+from .geometry import (estimate_features, LocalFeatures, project_planar, regularized_covariances,
                        rotate_vectors, rotation_angle, transform_points, voxel_size_for_count)
-from .matching import MATCHERS, PreparedTarget
+from .matching import PreparedTarget
 from .metrics import METRICS, PLANAR_IDX
 from .rejection import RejectionContext
 from .solvers import SOLVERS
@@ -140,17 +140,18 @@ class Registration:
         t0 = time.perf_counter()
         c = self.config
         model = None
-        if hasattr(target, 'closest_points'):
+        from .models import PointSet
+        if isinstance(target, PointSet):
+            # A point set is sampled like a raw cloud; only given normals are kept.
+            if normals is None:
+                normals = getattr(target, '_normals', None)
+            target_pts = as_points(target.points, 'target')
+        elif hasattr(target, 'closest_points'):
             model = target
-            pts = getattr(target, 'points', None)
-            if pts is None or getattr(target, 'is_point_set', False) is False:
-                lo, hi = target.bounds()
-                diag = float(np.linalg.norm(np.asarray(hi) - np.asarray(lo)))
-                spacing = getattr(self.sampler, 'voxel_size', 0.0) or diag / 200.0
-                pts = target.sample_points(min(spacing, diag / 50.0))
-            if normals is None and getattr(target, 'point_normals', None) is not None:
-                normals = target.point_normals
-            target_pts = as_points(pts, 'target')
+            lo, hi = target.bounds()
+            diag = float(np.linalg.norm(np.asarray(hi) - np.asarray(lo)))
+            spacing = getattr(self.sampler, 'voxel_size', 0.0) or diag / 200.0
+            target_pts = as_points(target.sample_points(min(spacing, diag / 50.0)), 'target')
         else:
             target_pts = as_points(target, 'target')
         target_pts, normals = _finite(target_pts, normals)
@@ -159,19 +160,27 @@ class Registration:
         f = c.features
         res = self.resolution(target_pts)
         levels = []
+        sparse = self.sampler.name not in ('voxel', 'all')
+        full = None
         for s in c.schedule.scales:
+            feats = None
             if c.sampling_apply_to in ('target', 'both') and model is None:
                 tn = normals
-                if getattr(self.sampler, 'needs_normals', False) and tn is None:
-                    tn = estimate_features(target_pts, f.k_neighbors).normals
+                if (getattr(self.sampler, 'needs_normals', False) or sparse) and tn is None:
+                    # sparse samplers: features from the full cloud (see _prepare_source)
+                    if full is None:
+                        full = estimate_features(target_pts, f.k_neighbors)
+                    tn = full.normals
                 idx = self.sampler(target_pts, tn, s, res)
+                if full is not None and sparse:
+                    feats = _take_features(full, idx)
             else:
                 idx = np.arange(len(target_pts))
             levels.append(PreparedTarget(
                 target_pts[idx], f.k_neighbors, f.covariance_epsilon, model=model,
                 organized_shape=organized_shape if len(idx) == len(target_pts) else None,
                 viewpoint=np.array([f.viewpoint_x, f.viewpoint_y, f.viewpoint_z]),
-                normals=None if normals is None else normals[idx]))
+                normals=None if normals is None else normals[idx], features=feats))
         return PreparedTargets(levels, c.schedule.scales, time.perf_counter() - t0, res)
 
     # ------------------------------------------------------------------ register
@@ -264,20 +273,34 @@ class Registration:
                     or any(r.name == 'normal_angle' for r in self.rejectors))
 
     def _prepare_source(self, src, source_normals, scale, res):
+        """Sample the source and compute the features the stages need.
+
+        Voxel sampling keeps a regular cloud, so features come from the sampled points
+        (as small_gicp does); sparse samplers (random, uniform, normal-space, stable)
+        would leave irregular neighbourhoods, so their features come from the full cloud.
+        """
         c = self.config
         f = c.features
         vp = np.array([f.viewpoint_x, f.viewpoint_y, f.viewpoint_z])
+        needs = self._needs_source_features() or self.metric.needs_target_normals
+        sparse = self.sampler.name not in ('voxel', 'all')
+        full = None
         if c.sampling_apply_to in ('source', 'both'):
             pre = source_normals
-            if getattr(self.sampler, 'needs_normals', False) and pre is None:
-                pre = estimate_features(src, f.k_neighbors, viewpoint=vp).normals
+            if (getattr(self.sampler, 'needs_normals', False) or (needs and sparse)) \
+                    and pre is None:
+                full = estimate_features(src, f.k_neighbors, viewpoint=vp)
+                pre = full.normals
             rows = self.sampler(src, pre, scale, res)
         else:
             rows = np.arange(len(src))
         pts = src[rows]
         nrm = cov = curv = None
-        if self._needs_source_features() or self.metric.needs_target_normals:
-            feats = estimate_features(pts, f.k_neighbors, cKDTree(pts), vp)
+        if needs:
+            if full is not None:
+                feats = _take_features(full, rows)
+            else:
+                feats = estimate_features(pts, f.k_neighbors, cKDTree(pts), vp)
             nrm = feats.normals if source_normals is None else source_normals[rows]
             curv = feats.curvature
             if self.metric.needs_covariances:
@@ -300,7 +323,7 @@ class Registration:
         if cov is not None:
             R = T[:3, :3]
             corr.source_cov = np.matmul(np.matmul(R, cov[si]), R.T)
-            if tgt.model is not None and not getattr(tgt.model, 'is_point_set', False):
+            if tgt.model is not None:
                 corr.target_cov = _plane_cov(corr.target_normals, tgt.covariance_epsilon)
             else:
                 corr.target_cov = tgt.covariances[corr.target_idx]
@@ -343,6 +366,11 @@ class Registration:
         except np.linalg.LinAlgError:
             cov[:] = np.inf
         return cov, Degeneracy(cond, lam, dirs, bool(weak.any()))
+
+
+def _take_features(feats: LocalFeatures, rows) -> LocalFeatures:
+    return LocalFeatures(feats.normals[rows], feats.curvature[rows], feats.covariances[rows],
+                         feats.eigenvalues[rows], feats.eigenvectors[rows])
 
 
 def _plane_cov(normals, eps):

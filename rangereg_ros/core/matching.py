@@ -28,7 +28,8 @@ class PreparedTarget:
     def __init__(self, points: Points, k_neighbors: int = 15, covariance_epsilon: float = 1e-3,
                  model: Any = None, organized_shape: Optional[Tuple[int, int]] = None,
                  viewpoint: Optional[FloatArray] = None,
-                 normals: Optional[Normals] = None) -> None:
+                 normals: Optional[Normals] = None,
+                 features: Optional[LocalFeatures] = None) -> None:
         self.points = np.ascontiguousarray(points, dtype=np.float64)
         self.model = model
         self.k_neighbors = k_neighbors
@@ -36,7 +37,7 @@ class PreparedTarget:
         self.organized_shape = organized_shape
         self.viewpoint = viewpoint
         self.tree = cKDTree(self.points) if len(self.points) else None
-        self._features: Optional[LocalFeatures] = None
+        self._features: Optional[LocalFeatures] = features
         self._given_normals = normals
         self._cov: Optional[FloatArray] = None
         self._boundary: Optional[np.ndarray] = None
@@ -127,7 +128,7 @@ class ClosestPointMatcher(_Checked):
     """
 
     def __call__(self, source, target, max_distance, source_normals=None):
-        if target.model is not None and not getattr(target.model, 'is_point_set', False):
+        if target.model is not None:
             cp = target.model.closest_points(source)
             keep = np.flatnonzero(cp.distances <= max_distance)
             c = _pairs(keep, cp.index[keep], source, target, cp.points[keep], cp.normals[keep])
@@ -176,7 +177,8 @@ class ProjectionMatcher(_Checked):
     """
 
     camera: str = field(default='spherical', metadata={
-        'doc': 'spherical | pinhole | organized', 'choices': ('spherical', 'pinhole', 'organized')})
+        'doc': 'spherical | pinhole | organized',
+        'choices': ('spherical', 'pinhole', 'organized')})
     width: int = field(default=1024, metadata={'doc': 'range-image columns', 'range': (4, None)})
     height: int = field(default=64, metadata={'doc': 'range-image rows', 'range': (1, None)})
     fx: float = field(default=525.0, metadata={'doc': 'pinhole focal length x [px]'})

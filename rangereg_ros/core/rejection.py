@@ -129,8 +129,8 @@ class BoundaryRejector(_Checked):
 
     def __call__(self, corr, ctx):
         target = ctx.target
-        if len(corr) == 0 or target.model is not None and not getattr(
-                target.model, 'is_point_set', False) and not hasattr(target.model, 'boundary_mask'):
+        analytic = target.model is not None and not hasattr(target.model, 'boundary_mask')
+        if len(corr) == 0 or analytic:
             return np.ones(len(corr), dtype=bool)
         idx = corr.target_idx
         ok = (idx >= 0) & (idx < len(target))

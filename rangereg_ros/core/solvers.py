@@ -144,8 +144,8 @@ class OrthonormalSolver(_ClosedForm):
             raise RegistrationError('orthonormal: correspondences are collinear')
         v1, v2 = V[:, 2], V[:, 1]
         u1, u2 = M @ v1 / np.sqrt(lam[2]), M @ v2 / np.sqrt(lam[1])
-        return np.outer(u1, v1) + np.outer(u2, v2) + np.outer(np.cross(u1, u2),
-                                                               np.cross(v1, v2))
+        u3, v3 = np.cross(u1, u2), np.cross(v1, v2)
+        return np.outer(u1, v1) + np.outer(u2, v2) + np.outer(u3, v3)
 
 
 @SOLVERS.register('dual_quaternion')
