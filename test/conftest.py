@@ -15,7 +15,8 @@ CONFIG_DIR = REPO / 'config'
 # Hermetic DDS for every test process: never leave the machine, a distinct domain per run.
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 os.environ.setdefault('ROS_DOMAIN_ID', str(1 + os.getpid() % 100))
-os.environ.setdefault('FASTRTPS_DEFAULT_PROFILES_FILE', str(CONFIG_DIR / 'fastdds_large_clouds.xml'))
+os.environ.setdefault('FASTRTPS_DEFAULT_PROFILES_FILE',
+                      str(CONFIG_DIR / 'fastdds_large_clouds.xml'))
 os.environ.setdefault('MPLBACKEND', 'Agg')
 
 
