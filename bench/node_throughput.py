@@ -112,7 +112,7 @@ def main() -> int:
     from rangereg_ros.core.geometry import invert, transform_error
     from rangereg_ros.ros import conversions
 
-    rclpy.init()
+    rclpy.init(args=[])   # our own argv (--set k:=v) is not ROS arguments
     node = rclpy.create_node('throughput_publisher', start_parameter_services=False)
     pub = node.create_publisher(PointCloud2, '/bench/points', qos_profile_sensor_data)
     latencies, poses, diag = [], {}, {}
