@@ -174,41 +174,41 @@ def regularized_covariances(features: LocalFeatures, epsilon: float) -> FloatArr
     return np.matmul(V * np.array([epsilon, 1.0, 1.0]), V.transpose(0, 2, 1))
 
 
+def _voxel_keys(points: Points, voxel_size: float) -> np.ndarray:
+    """One int64 key per point naming its voxel (linear index, exact)."""
+    keys = np.floor(points * (1.0 / voxel_size)).astype(np.int64)
+    keys -= keys.min(axis=0)
+    ext = keys.max(axis=0) + 1
+    if float(ext[0]) * float(ext[1]) * float(ext[2]) < 2.0**62:
+        return keys[:, 0] + ext[0] * (keys[:, 1] + ext[1] * keys[:, 2])
+    return np.unique(keys, axis=0, return_inverse=True)[1].reshape(-1)
+
+
 def voxel_downsample(points: Points, voxel_size: float) -> np.ndarray:
     """Indices of one point per voxel: the point nearest its voxel's centroid (sorted)."""
     n = points.shape[0]
     if voxel_size <= 0 or n == 0:
         return np.arange(n)
-    keys = np.floor(points / voxel_size).astype(np.int64)
-    keys -= keys.min(axis=0)
-    ext = keys.max(axis=0) + 1
-    if float(ext[0]) * float(ext[1]) * float(ext[2]) < 2.0**62:
-        lin = keys[:, 0] + ext[0] * (keys[:, 1] + ext[1] * keys[:, 2])
-    else:   # huge extent: fall back to row-wise uniqueness
-        lin = np.unique(keys, axis=0, return_inverse=True)[1].reshape(-1)
-    order = np.argsort(lin, kind='stable')
+    lin = _voxel_keys(points, voxel_size)
+    order = np.argsort(lin)
     sl = lin[order]
     starts = np.flatnonzero(np.r_[True, sl[1:] != sl[:-1]])
     counts = np.diff(np.r_[starts, n])
     sp = points[order]
     centroids = np.add.reduceat(sp, starts, axis=0) / counts[:, None]
-    d2 = np.einsum('ij,ij->i', sp - np.repeat(centroids, counts, axis=0),
-                   sp - np.repeat(centroids, counts, axis=0))
-    group = np.repeat(np.arange(len(starts)), counts)
-    # Smallest d2 within each group: sort by (group, d2) and take each group's first.
-    o2 = np.lexsort((d2, group))
-    first = np.r_[True, group[o2][1:] != group[o2][:-1]]
-    return np.sort(order[o2[first]])
+    diff = sp - np.repeat(centroids, counts, axis=0)
+    d2 = np.einsum('ij,ij->i', diff, diff)
+    # the first point of each voxel attaining its minimum distance to the centroid
+    best = np.repeat(np.minimum.reduceat(d2, starts), counts)
+    hit = np.flatnonzero(d2 <= best)
+    first = hit[np.r_[True, np.searchsorted(starts, hit[1:], 'right')
+                      != np.searchsorted(starts, hit[:-1], 'right')]]
+    return np.sort(order[first])
 
 
 def voxel_count(points: Points, voxel_size: float) -> int:
-    """Number of occupied voxels of edge ``voxel_size``."""
-    keys = np.floor(points / voxel_size).astype(np.int64)
-    keys -= keys.min(axis=0)
-    ext = keys.max(axis=0) + 1
-    if float(ext[0]) * float(ext[1]) * float(ext[2]) >= 2.0**62:
-        return int(np.unique(keys, axis=0).shape[0])
-    return int(np.unique(keys[:, 0] + ext[0] * (keys[:, 1] + ext[1] * keys[:, 2])).shape[0])
+    """Count the occupied voxels of edge ``voxel_size``."""
+    return int(np.unique(_voxel_keys(points, voxel_size)).shape[0])
 
 
 def voxel_size_for_count(points: Points, target: int) -> float:

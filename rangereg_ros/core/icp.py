@@ -133,8 +133,14 @@ class Registration:
 
     # ------------------------------------------------------------------ target
     def prepare_target(self, target: Any, normals: Optional[FloatArray] = None,
-                       organized_shape=None) -> PreparedTargets:
-        """Build search structures and features for every schedule level."""
+                       organized_shape=None, features: Optional[LocalFeatures] = None,
+                       resolution: float = 0.0) -> PreparedTargets:
+        """Build search structures and features for every schedule level.
+
+        ``features`` (normals, covariances, ... per target point, e.g. cached by a map) are
+        used as they are when the target is not sampled; ``resolution`` [m] overrides the
+        automatic length scale (a map keeps its voxel edge).
+        """
         if isinstance(target, PreparedTargets):
             return target
         t0 = time.perf_counter()
@@ -158,7 +164,7 @@ class Registration:
         if len(target_pts) == 0:
             raise RegistrationError('the target has no finite points')
         f = c.features
-        res = self.resolution(target_pts)
+        res = resolution or self.resolution(target_pts)
         levels = []
         sparse = self.sampler.name not in ('voxel', 'all')
         full = None
@@ -176,6 +182,7 @@ class Registration:
                     feats = _take_features(full, idx)
             else:
                 idx = np.arange(len(target_pts))
+                feats = features
             levels.append(PreparedTarget(
                 target_pts[idx], f.k_neighbors, f.covariance_epsilon, model=model,
                 organized_shape=organized_shape if len(idx) == len(target_pts) else None,
