@@ -123,7 +123,7 @@ def test_result_carries_history_covariance_and_degeneracy(scans):
 
 
 def test_degeneracy_flags_a_corridor():
-    """Two parallel walls: translation along them is unobservable (weak direction ~ tx)."""
+    """Two parallel walls y = +-1.5: tx, tz and the rotation about y are unobservable."""
     rng = np.random.default_rng(0)
     x = rng.uniform(-10, 10, 6000)
     z = rng.uniform(-1, 1, 6000)
@@ -132,5 +132,8 @@ def test_degeneracy_flags_a_corridor():
     source = target + [0.05, 0.0, 0.0] + 0.001 * rng.normal(size=target.shape)
     res = Registration(default_config()).register(source, target)
     assert res.degeneracy.degenerate
-    weak = np.abs(res.degeneracy.weak_directions)
-    assert np.any(weak[:, 3] > 0.9), res.degeneracy.weak_directions
+    weak = res.degeneracy.weak_directions            # orthonormal rows spanning the weak space
+    for axis in (1, 3, 5):                           # ry, tx, tz lie in the weak subspace
+        e = np.eye(6)[axis]
+        assert np.linalg.norm(weak @ e) > 0.99, (axis, weak)
+    assert np.linalg.norm(weak @ np.eye(6)[4]) < 0.1  # ty (across the corridor) is strong
