@@ -26,7 +26,7 @@ TANGENTIAL = np.array([[0.05, 0.0, 0.0], [-0.04, 0.06, 0.0], [0.0, -0.05, 0.0],
 
 
 def grbf_field(p, sigma=0.45, weights=WEIGHTS):
-    """A known Gaussian-RBF motion field (the model class of the estimator)."""
+    """Evaluate a known Gaussian-RBF motion field (the model class of the estimator)."""
     d2 = np.sum((p[:, None, :] - CENTRES[None]) ** 2, axis=2)
     return np.exp(-d2 / (2 * sigma ** 2)) @ weights
 

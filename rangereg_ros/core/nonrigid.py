@@ -268,7 +268,7 @@ class MotionResult:
         return self.points + self.displacement
 
     def summary(self) -> Dict[str, Any]:
-        """JSON-ready summary (points, displacement, residual RMS, dilation range, time)."""
+        """Return a JSON-ready dict: points, displacement, residual RMS, dilation, time."""
         mag = self.magnitude
         fin = np.isfinite(self.dilation)
         return {
@@ -324,6 +324,7 @@ class NonrigidMotion:
     conformal nonrigid motion", CVGIP: Image Understanding 60(1), 1994.
     Laskov & Kambhamettu, "Curvature-based algorithms for nonrigid motion and
     correspondence estimation", IEEE PAMI 25(10), 2003.
+
     """
 
     def __init__(self, config: Any = None, callback: Optional[ProgressCallback] = None,
@@ -381,6 +382,7 @@ class NonrigidMotion:
         correspondences : (K, 2) int array, 'rows' or None
             Known pairs (before row, after row); ``'rows'`` pairs row i with row i. With
             none, correspondences are found and refined by closest points (both ways).
+
         """
         t0 = time.perf_counter()
         cfg = self._config()
@@ -619,7 +621,7 @@ class NonrigidMotion:
             raise RuntimeError('NonrigidMotion is not fitted yet; call fit(before, after)')
 
     def predict(self, points) -> Points:
-        """Displacement [m] at arbitrary points of the before-frame: ``after ~ x + predict(x)``."""
+        """Return the displacement [m] at points of the before-frame (after ~ x + v(x))."""
         self._check_fitted()
         x = np.asarray(points, dtype=np.float64)
         if x.ndim != 2 or x.shape[1] != 3:
@@ -629,7 +631,7 @@ class NonrigidMotion:
         return xa + self._field_n((xa - self._mu) / self._scale) * self._scale - x
 
     def transform(self, points) -> Points:
-        """The moved points ``x + predict(x)``."""
+        """Return the moved points ``x + predict(x)``."""
         return np.asarray(points, dtype=np.float64) + self.predict(points)
 
     def fit_transform(self, before, after, correspondences=None) -> Points:

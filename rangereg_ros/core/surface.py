@@ -44,6 +44,7 @@ class SurfaceFrames:
         First fundamental form of the fitted Monge patch in the PCA frame at the point.
     fit_rms : (N,)
         RMS residual of the quadric fit [m] (a noise / reliability indicator).
+
     """
 
     normals: Normals
@@ -97,6 +98,7 @@ def principal_frames(points: Points, k_neighbors: int = 20,
     Returns
     -------
     SurfaceFrames
+
     """
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
