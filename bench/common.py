@@ -13,6 +13,9 @@ from scipy.spatial.transform import Rotation
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / 'shared' / 'data'
+if not DATA.is_dir():
+    from rangereg_ros.core.datasets import shared_data_dir
+    DATA = shared_data_dir(REPO)
 BUNNY = DATA / 'stanford_bunny_scans'
 CACHE = REPO / 'bench' / '.cache'
 BUNNY_SCANS = ['bun000', 'bun045', 'bun090', 'bun180', 'bun270', 'bun315', 'chin',

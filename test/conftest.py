@@ -8,8 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from rangereg_ros.core.datasets import shared_data_dir
+
 REPO = Path(__file__).resolve().parents[1]
-DATA_DIR = REPO.parent / 'shared' / 'data'
+DATA_DIR = shared_data_dir(REPO)
 CONFIG_DIR = REPO / 'config'
 
 # Hermetic DDS for every test process: never leave the machine, a distinct domain per run.

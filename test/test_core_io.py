@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 import struct
 import warnings
 
@@ -13,7 +12,7 @@ from rangereg_ros.core import _lzf, io
 from rangereg_ros.core.models import ImplicitSurface, PointSet, TriangleMesh
 from rangereg_ros.core.types import FileFormatError
 
-DATA_DIR = Path(__file__).resolve().parents[1].parent / 'shared' / 'data'
+from conftest import DATA_DIR
 BUNNY = DATA_DIR / 'stanford_bunny_scans'
 OUTDOOR = DATA_DIR / 'koide3_gicp_outdoor_pair'
 CAR = DATA_DIR / 'libpointmatcher_car_pair'

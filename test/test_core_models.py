@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,7 +9,7 @@ from scipy.spatial import cKDTree
 
 from rangereg_ros.core import models as M
 
-DATA_DIR = Path(__file__).resolve().parents[1].parent / 'shared' / 'data'
+from conftest import DATA_DIR
 MESH = DATA_DIR / 'stanford_bunny_scans' / 'reconstruction' / 'bun_zipper_res2.ply'
 
 

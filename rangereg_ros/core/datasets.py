@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Dict
+from typing import Dict, Optional
 
 import numpy as np
 
@@ -43,3 +43,33 @@ def read_bun_conf(path) -> Dict[str, Transform]:
 def bunny_relative(poses: Dict[str, Transform], target: str, source: str) -> Transform:
     """``T_target_source = T_world_target^-1 T_world_source``."""
     return invert(poses[target]) @ poses[source]
+
+
+def shared_data_dir(repo: Optional[Path] = None) -> Path:
+    """
+    Locate the project's shared real data (``../shared/data`` from the repo root).
+
+    Looked up in order: ``$RANGEREG_DATA``; ``<repo>/../shared/data``; and, for a clone
+    made from a local checkout (``git clone /work/main /tmp/x``), the same path beside
+    the checkout it was cloned from. The first existing folder wins; otherwise the
+    conventional path is returned so that errors name it.
+    """
+    import os
+    import subprocess
+    repo = Path(repo) if repo else Path(__file__).resolve().parents[2]
+    candidates = []
+    if os.environ.get('RANGEREG_DATA'):
+        candidates.append(Path(os.environ['RANGEREG_DATA']))
+    conventional = repo.parent / 'shared' / 'data'
+    candidates.append(conventional)
+    try:
+        url = subprocess.run(['git', '-C', str(repo), 'config', '--get', 'remote.origin.url'],
+                             capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        url = ''
+    if url and '://' not in url and not url.startswith('git@'):
+        candidates.append(Path(url).resolve().parent / 'shared' / 'data')
+    for cand in candidates:
+        if cand.is_dir():
+            return cand
+    return conventional

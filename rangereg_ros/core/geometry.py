@@ -10,6 +10,15 @@ from scipy.spatial import cKDTree
 from .types import FloatArray, Normals, Points, Transform
 
 
+PARALLEL_QUERY_MIN = 2000
+
+
+def query_workers(n_queries: int, k: int = 1) -> int:
+    """Threads for a k-d tree query: one below ~2000 point-neighbour lookups, where
+    starting threads costs more than it saves (measured on 2 cores), else all."""
+    return -1 if n_queries * k >= PARALLEL_QUERY_MIN else 1
+
+
 def transform_points(T: Transform, points: Points) -> Points:
     """Apply ``p' = R p + t`` to (N, 3) points."""
     return points @ T[:3, :3].T + T[:3, 3]
@@ -96,23 +105,81 @@ def project_planar(T: Transform) -> Transform:
 
 
 class LocalFeatures:
-    """Normals, curvature and covariances from the k nearest neighbours (PCA).
+    """
+    Normals, curvature and covariances from the k nearest neighbours (PCA).
 
     Curvature is the surface variation ``lambda_0 / (lambda_0 + lambda_1 + lambda_2)``
-    (Pauly, Gross, Kobbelt 2002); normals point towards ``viewpoint``.
+    (Pauly, Gross, Kobbelt 2002); normals point towards ``viewpoint``. ``eigenvectors``
+    (columns ascending) are computed on first use.
     """
 
     def __init__(self, normals: Normals, curvature: FloatArray, covariances: FloatArray,
-                 eigenvalues: FloatArray, eigenvectors: FloatArray) -> None:
+                 eigenvalues: FloatArray, eigenvectors: Optional[FloatArray] = None) -> None:
         self.normals = normals
         self.curvature = curvature
         self.covariances = covariances
         self.eigenvalues = eigenvalues      # (N, 3) ascending
-        self.eigenvectors = eigenvectors    # (N, 3, 3), columns match eigenvalues
+        self._eigenvectors = eigenvectors
+
+    @property
+    def eigenvectors(self) -> FloatArray:
+        if self._eigenvectors is None:
+            _, vecs = np.linalg.eigh(self.covariances)
+            flip = np.einsum('ij,ij->i', vecs[:, :, 0], self.normals) < 0
+            vecs[flip, :, 0] *= -1
+            self._eigenvectors = vecs
+        return self._eigenvectors
+
+    def take(self, rows) -> 'LocalFeatures':
+        """Return the features of a subset of the points."""
+        ev = None if self._eigenvectors is None else self._eigenvectors[rows]
+        return LocalFeatures(self.normals[rows], self.curvature[rows],
+                             self.covariances[rows], self.eigenvalues[rows], ev)
+
+
+def symmetric_eig3(A: FloatArray) -> Tuple[FloatArray, FloatArray]:
+    """
+    Eigenvalues (ascending) and the smallest eigenvector of symmetric 3x3 matrices.
+
+    Closed-form eigenvalues from the characteristic cubic (Smith 1961), the eigenvector
+    as the largest cross product of two rows of ``A - lambda_0 I``; matrices whose
+    smallest eigenvalue is (nearly) repeated fall back to LAPACK.
+    """
+    a00, a11, a22 = A[:, 0, 0], A[:, 1, 1], A[:, 2, 2]
+    a01, a02, a12 = A[:, 0, 1], A[:, 0, 2], A[:, 1, 2]
+    q = (a00 + a11 + a22) / 3.0
+    p1 = a01 * a01 + a02 * a02 + a12 * a12
+    p2 = (a00 - q) ** 2 + (a11 - q) ** 2 + (a22 - q) ** 2 + 2.0 * p1
+    p = np.sqrt(p2 / 6.0)
+    safe = np.where(p > 0, p, 1.0)
+    b00, b11, b22 = (a00 - q) / safe, (a11 - q) / safe, (a22 - q) / safe
+    b01, b02, b12 = a01 / safe, a02 / safe, a12 / safe
+    det = (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02)
+           + b02 * (b01 * b12 - b11 * b02))
+    phi = np.arccos(np.clip(det / 2.0, -1.0, 1.0)) / 3.0
+    l_max = q + 2.0 * p * np.cos(phi)
+    l_min = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    evals = np.stack([l_min, 3.0 * q - l_max - l_min, l_max], axis=1)
+    M = A - l_min[:, None, None] * np.eye(3)
+    c = np.stack([np.cross(M[:, 0], M[:, 1]), np.cross(M[:, 0], M[:, 2]),
+                  np.cross(M[:, 1], M[:, 2])], axis=1)          # (N, 3 pairs, 3)
+    norms = np.einsum('npi,npi->np', c, c)
+    best = np.argmax(norms, axis=1)
+    rows = np.arange(len(A))
+    vec = c[rows, best]
+    nrm = np.sqrt(norms[rows, best])
+    scale = np.maximum(np.abs(evals[:, 2]), 1e-300)
+    bad = ~(nrm > 1e-10 * scale ** 2) | ~(evals[:, 1] - evals[:, 0] > 1e-8 * scale)
+    vec = vec / np.where(nrm > 0, nrm, 1.0)[:, None]
+    if bad.any():
+        w, v = np.linalg.eigh(A[bad])
+        evals[bad] = w
+        vec[bad] = v[:, :, 0]
+    return evals, vec
 
 
 def estimate_features(points: Points, k: int = 15, tree: Optional[cKDTree] = None,
-                      viewpoint: Optional[FloatArray] = None, workers: int = -1
+                      viewpoint: Optional[FloatArray] = None, workers: int = 0
                       ) -> LocalFeatures:
     """PCA of each point's k-neighbourhood (k is clipped to the cloud size)."""
     n = points.shape[0]
@@ -124,22 +191,21 @@ def estimate_features(points: Points, k: int = 15, tree: Optional[cKDTree] = Non
     k = int(min(k, n))
     if tree is None:
         tree = cKDTree(points)
-    _, idx = tree.query(points, k=k, workers=workers)
+    _, idx = tree.query(points, k=k, workers=workers or query_workers(n, k))
     if np.ptp(points[:, 2]) == 0.0:
         return _planar_features(points, idx, viewpoint)
     nb = points[idx]                                   # (N, k, 3)
     mean = nb.mean(axis=1, keepdims=True)
     d = nb - mean
     cov = np.matmul(d.transpose(0, 2, 1), d) / k
-    evals, evecs = np.linalg.eigh(cov)
+    evals, normals = symmetric_eig3(cov)
     evals = np.clip(evals, 0.0, None)
-    normals = evecs[:, :, 0].copy()
     vp = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=float)
     flip = np.einsum('ij,ij->i', normals, vp - points) < 0
     normals[flip] *= -1
     total = evals.sum(axis=1)
     curvature = np.where(total > 0, evals[:, 0] / np.maximum(total, 1e-300), 0.0)
-    return LocalFeatures(normals, curvature, cov, evals, evecs)
+    return LocalFeatures(normals, curvature, cov, evals)
 
 
 def _planar_features(points: Points, idx, viewpoint) -> LocalFeatures:
@@ -170,8 +236,9 @@ def _planar_features(points: Points, idx, viewpoint) -> LocalFeatures:
 
 def regularized_covariances(features: LocalFeatures, epsilon: float) -> FloatArray:
     """GICP plane-like covariances: eigenvalues set to (eps, 1, 1) (Segal 2009, Sec. III.B)."""
-    V = features.eigenvectors
-    return np.matmul(V * np.array([epsilon, 1.0, 1.0]), V.transpose(0, 2, 1))
+    # V diag(eps, 1, 1) V^T = I - (1 - eps) n n^T for the unit normal n = v_0.
+    n = features.normals
+    return np.eye(3)[None] - (1.0 - epsilon) * n[:, :, None] * n[:, None, :]
 
 
 def _voxel_keys(points: Points, voxel_size: float) -> np.ndarray:

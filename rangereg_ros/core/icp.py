@@ -376,8 +376,7 @@ class Registration:
 
 
 def _take_features(feats: LocalFeatures, rows) -> LocalFeatures:
-    return LocalFeatures(feats.normals[rows], feats.curvature[rows], feats.covariances[rows],
-                         feats.eigenvalues[rows], feats.eigenvectors[rows])
+    return feats.take(rows)
 
 
 def _plane_cov(normals, eps):

@@ -12,7 +12,8 @@ from typing import Any, Dict, Optional, Protocol, Tuple
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .geometry import estimate_features, LocalFeatures, regularized_covariances
+from .geometry import (estimate_features, LocalFeatures, query_workers,
+                       regularized_covariances)
 from .registry import check_range, Registry
 from .types import Correspondences, FloatArray, Normals, Points
 
@@ -83,7 +84,7 @@ class PreparedTarget:
                 self._boundary = self.model.boundary_mask(self.points)
             else:
                 k = min(self.k_neighbors, len(self))
-                dist, idx = self.tree.query(self.points, k=k, workers=-1)
+                dist, idx = self.tree.query(self.points, k=k, workers=query_workers(len(self), k))
                 off = self.points[idx].mean(axis=1) - self.points
                 nrm = self.normals
                 off -= np.einsum('ij,ij->i', off, nrm)[:, None] * nrm
@@ -134,7 +135,8 @@ class ClosestPointMatcher(_Checked):
             c = _pairs(keep, cp.index[keep], source, target, cp.points[keep], cp.normals[keep])
             return c
         bound = max_distance if np.isfinite(max_distance) else np.inf
-        d, j = target.tree.query(source, k=1, distance_upper_bound=bound, workers=-1)
+        d, j = target.tree.query(source, k=1, distance_upper_bound=bound,
+                                 workers=query_workers(len(source)))
         keep = np.flatnonzero(np.isfinite(d))
         return _pairs(keep, j[keep], source, target)
 
@@ -151,7 +153,8 @@ class NormalShootingMatcher(_Checked):
     def __call__(self, source, target, max_distance, source_normals=None):
         k = min(self.k, len(target))
         bound = max_distance if np.isfinite(max_distance) else np.inf
-        d, j = target.tree.query(source, k=k, distance_upper_bound=bound, workers=-1)
+        d, j = target.tree.query(source, k=k, distance_upper_bound=bound,
+                                 workers=query_workers(len(source), k))
         d, j = d.reshape(len(source), k), j.reshape(len(source), k)
         valid = np.isfinite(d)
         jj = np.where(valid, j, 0)
@@ -238,7 +241,7 @@ class ProjectionMatcher(_Checked):
         img, w, h = self._image(target)
         if self.camera == 'organized':
             # Pixel of a source point = pixel of its nearest target point's grid cell.
-            _, j = target.tree.query(source, k=1, workers=-1)
+            _, j = target.tree.query(source, k=1, workers=query_workers(len(source)))
             u, v = (j % w).astype(float), (j // w).astype(float)
             ok = np.ones(len(source), dtype=bool)
         else:
@@ -283,7 +286,8 @@ class CompatibleMatcher(_Checked):
                  source_curvature=None):
         k = min(self.k, len(target))
         bound = max_distance if np.isfinite(max_distance) else np.inf
-        d, j = target.tree.query(source, k=k, distance_upper_bound=bound, workers=-1)
+        d, j = target.tree.query(source, k=k, distance_upper_bound=bound,
+                                 workers=query_workers(len(source), k))
         d, j = d.reshape(len(source), k), j.reshape(len(source), k)
         valid = np.isfinite(d)
         jj = np.where(valid, j, 0)

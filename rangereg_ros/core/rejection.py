@@ -13,6 +13,7 @@ from typing import Protocol
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .geometry import query_workers
 from .registry import check_range, Registry
 from .types import BoolArray, Correspondences
 
@@ -149,7 +150,7 @@ class OneToOneRejector(_Checked):
         if len(corr) == 0:
             return np.zeros(0, dtype=bool)
         tree = cKDTree(ctx.source)
-        _, back = tree.query(corr.target_points, k=1, workers=-1)
+        _, back = tree.query(corr.target_points, k=1, workers=query_workers(len(corr)))
         return back == corr.source_idx
 
 
@@ -173,7 +174,7 @@ class InconsistentPairsRejector(_Checked):
         if n <= self.k:
             return np.ones(n, dtype=bool)
         p, q = corr.source_points, corr.target_points
-        dist, nb = cKDTree(p).query(p, k=self.k + 1, workers=-1)
+        dist, nb = cKDTree(p).query(p, k=self.k + 1, workers=query_workers(n, self.k))
         nb = nb[:, 1:]
         dp = dist[:, 1:]
         dq = np.linalg.norm(q[:, None, :] - q[nb], axis=2)
