@@ -168,7 +168,13 @@ class Registration:
         levels = []
         sparse = self.sampler.name not in ('voxel', 'all')
         full = None
-        for s in c.schedule.scales:
+        # Voxel levels are built finest first, each coarser one from the previous level's
+        # points (the points are the same kind, the cost falls with every level).
+        order = np.argsort(c.schedule.scales)
+        by_level: Dict[int, PreparedTarget] = {}
+        base_idx = np.arange(len(target_pts))
+        for li in order:
+            s = c.schedule.scales[li]
             feats = None
             if c.sampling_apply_to in ('target', 'both') and model is None:
                 tn = normals
@@ -177,17 +183,22 @@ class Registration:
                     if full is None:
                         full = estimate_features(target_pts, f.k_neighbors)
                     tn = full.normals
-                idx = self.sampler(target_pts, tn, s, res)
+                if self.sampler.name == 'voxel':
+                    idx = base_idx[self.sampler(target_pts[base_idx], None, s, res)]
+                    base_idx = idx
+                else:
+                    idx = self.sampler(target_pts, tn, s, res)
                 if full is not None and sparse:
                     feats = _take_features(full, idx)
             else:
                 idx = np.arange(len(target_pts))
                 feats = features
-            levels.append(PreparedTarget(
+            by_level[li] = PreparedTarget(
                 target_pts[idx], f.k_neighbors, f.covariance_epsilon, model=model,
                 organized_shape=organized_shape if len(idx) == len(target_pts) else None,
                 viewpoint=np.array([f.viewpoint_x, f.viewpoint_y, f.viewpoint_z]),
-                normals=None if normals is None else normals[idx], features=feats))
+                normals=None if normals is None else normals[idx], features=feats)
+        levels = [by_level[i] for i in range(len(c.schedule.scales))]
         return PreparedTargets(levels, c.schedule.scales, time.perf_counter() - t0, res)
 
     # ------------------------------------------------------------------ register
@@ -219,9 +230,10 @@ class Registration:
         converged = False
         total_iter = 0
         last = None
+        res = targets.resolution
+        sources = self._prepare_source_levels(src, source_normals, targets.scales, res)
         for level, (scale, tgt) in enumerate(zip(targets.scales, targets.levels)):
-            res = targets.resolution
-            pts, nrm, cov, curv, rows = self._prepare_source(src, source_normals, scale, res)
+            pts, nrm, cov, curv, rows = sources[level]
             gate = self.gate(res, scale)
             converged = False
             prev_cost = None
@@ -278,6 +290,23 @@ class Registration:
                     or getattr(self.matcher, 'needs_source_normals', False)
                     or self.weighter.name == 'normal_compatibility'
                     or any(r.name == 'normal_angle' for r in self.rejectors))
+
+    def _prepare_source_levels(self, src, source_normals, scales, res):
+        """Per-level sampled sources; voxel levels finest first, each from the previous."""
+        out = {}
+        base = np.arange(len(src))
+        for li in np.argsort(scales):
+            if self.sampler.name == 'voxel' and self.config.sampling_apply_to in (
+                    'source', 'both'):
+                pts, nrm, cov, curv, rows = self._prepare_source(
+                    src[base], None if source_normals is None else source_normals[base],
+                    scales[li], res)
+                rows = base[rows]
+                base = rows
+                out[li] = (pts, nrm, cov, curv, rows)
+            else:
+                out[li] = self._prepare_source(src, source_normals, scales[li], res)
+        return [out[i] for i in range(len(scales))]
 
     def _prepare_source(self, src, source_normals, scale, res):
         """Sample the source and compute the features the stages need.

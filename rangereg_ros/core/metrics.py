@@ -171,7 +171,7 @@ class PlaneToPlaneMetric:
     def system(self, corr, w):
         p = corr.source_points
         e = corr.target_points - p
-        M = np.linalg.inv(corr.target_cov + corr.source_cov)        # (K, 3, 3)
+        M = inv3_symmetric(corr.target_cov + corr.source_cov)       # (K, 3, 3)
         Mw = M * w[:, None, None]
         # J_i = [[p]x, -I]; H = sum J^T M J, g = sum J^T M e; [p]x^T v = v x p.
         P = skew(p)
@@ -185,6 +185,22 @@ class PlaneToPlaneMetric:
         g = np.concatenate([np.cross(Me, p).sum(axis=0), -Me.sum(axis=0)])
         cost = float(np.einsum('ni,ni->', e, Me))
         return H, g, cost, 3 * len(corr)
+
+
+def inv3_symmetric(A: FloatArray) -> FloatArray:
+    """Inverse of symmetric positive-definite 3x3 matrices via the adjugate (vectorised)."""
+    a, b, c = A[:, 0, 0], A[:, 0, 1], A[:, 0, 2]
+    d, e, f = A[:, 1, 1], A[:, 1, 2], A[:, 2, 2]
+    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
+    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * c00 + b * c01 + c * c02
+    if not np.all(np.abs(det) > 1e-300):
+        return np.linalg.inv(A)
+    out = np.empty_like(A)
+    out[:, 0, 0], out[:, 0, 1], out[:, 0, 2] = c00, c01, c02
+    out[:, 1, 0], out[:, 1, 1], out[:, 1, 2] = c01, c11, c12
+    out[:, 2, 0], out[:, 2, 1], out[:, 2, 2] = c02, c12, c22
+    return out / det[:, None, None]
 
 
 PLANAR_IDX = np.array([2, 3, 4])   # rz, tx, ty
