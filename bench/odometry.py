@@ -55,24 +55,24 @@ def fmt_row(seq, method, ev_or_pair, ms, kiss_ms, n):
     ratio = ms / kiss_ms if kiss_ms and np.isfinite(kiss_ms) else float('nan')
     if isinstance(ev_or_pair, tuple):
         dt, dr = ev_or_pair
-        return (f'{seq:<16} {method:<18} {n:>5} {"pair: %.3f m / %.3f deg" % (dt, dr):>28} '
+        return (f'{seq:<16} {method:<18} {n:>7} {"pair: %.3f m / %.3f deg" % (dt, dr):>28} '
                 f'{"":>10} {ms:>8.1f} {ratio:>6.2f}')
     d = ev_or_pair.drift
-    return (f'{seq:<16} {method:<18} {n:>5} {d["translation_pct"]:>9.3f} % '
+    return (f'{seq:<16} {method:<18} {n:>7} {d["translation_pct"]:>9.3f} % '
             f'{d["rotation_deg_per_100m"]:>8.3f} d/100m {ev_or_pair.ate_aligned["rmse"]:>10.4f} '
             f'{ms:>8.1f} {ratio:>6.2f}')
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument('--frames', type=int, default=120)
+    ap.add_argument('--frames', type=int, default=130)
     ap.add_argument('--presets', default='default,point_to_plane')
     ap.add_argument('--sequences', default='all',
                     help='comma list of street,street_swept,indoor,indoor_swept,outdoor_pair')
     args = ap.parse_args()
     presets = [p for p in args.presets.split(',') if p]
     wanted = None if args.sequences == 'all' else set(args.sequences.split(','))
-    head = (f'{"sequence":<16} {"method":<18} {"scans":>5} {"drift":>11} {"rot. drift":>15} '
+    head = (f'{"sequence":<16} {"method":<18} {"aligned":>7} {"drift":>11} {"rot. drift":>15} '
             f'{"ATE [m]":>10} {"ms/scan":>8} {"ratio":>6}')
     print(head)
     print('-' * len(head))
@@ -90,7 +90,7 @@ def main() -> int:
             res = run_one(scans, preset, ovr, crosscheck=(i == 0))
             est = Trajectory(np.array(res.poses), np.array(res.stamps))
             if i == 0:
-                kiss = (Trajectory(np.array(res.kiss_poses), np.array(res.stamps)),
+                kiss = (Trajectory(np.array(res.kiss_poses), np.array(res.kiss_stamps)),
                         res.kiss_ms_per_scan)
             rows.append((preset, evaluate(est, gt), res.ms_per_scan, len(res.poses)))
         kev = evaluate(kiss[0], gt)

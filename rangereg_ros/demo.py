@@ -219,12 +219,12 @@ def main(argv: Optional[List[str]] = None) -> int:
              for s in read_scans(bag, '/points' if not seq.sensor.planar else '/scan'))
     offline = run_pipeline(scans, configs, crosscheck=True)
     write_tum(out / 'offline.tum', offline.stamps, offline.poses)
-    write_tum(out / 'kiss_icp.tum', offline.stamps, offline.kiss_poses)
+    write_tum(out / 'kiss_icp.tum', offline.kiss_stamps, offline.kiss_poses)
     write_tum(out / 'ground_truth.tum', stamps_gt, poses_gt)
     runs = [('scan_aligner node', Trajectory(node_poses, node_stamps), float('nan')),
             ('offline pipeline', Trajectory(np.array(offline.poses), np.array(offline.stamps)),
              offline.ms_per_scan),
-            ('kiss-icp', Trajectory(np.array(offline.kiss_poses), np.array(offline.stamps)),
+            ('kiss-icp', Trajectory(np.array(offline.kiss_poses), np.array(offline.kiss_stamps)),
              offline.kiss_ms_per_scan)]
     evs = [evaluate(tr, gt) for _, tr, _ in runs]
     print('[4/4] evaluation against ground truth '
@@ -248,9 +248,12 @@ def main(argv: Optional[List[str]] = None) -> int:
     if diffs:
         print(f'node vs offline pipeline on the same stamps: max position difference '
               f'{max(diffs):.2e} m over {len(diffs)} poses')
-    kiss_vs_ours = np.linalg.norm(np.array(offline.poses)[:, :3, 3]
-                                  - np.array(offline.kiss_poses)[:, :3, 3], axis=1)
-    print(f'ours vs kiss-icp: mean {kiss_vs_ours.mean():.4f} m, final {kiss_vs_ours[-1]:.4f} m')
+    kp = {round(t, 6): T for t, T in zip(offline.kiss_stamps, offline.kiss_poses)}
+    kiss_vs_ours = np.array([np.linalg.norm(T[:3, 3] - kp[round(t, 6)][:3, 3])
+                             for t, T in zip(offline.stamps, offline.poses) if round(t, 6) in kp])
+    if kiss_vs_ours.size:
+        print(f'ours vs kiss-icp on the same scans: mean {kiss_vs_ours.mean():.4f} m, final '
+              f'{kiss_vs_ours[-1]:.4f} m')
     png = out / 'demo.png'
     plot(str(png), evs, [r[0] for r in runs])
     print(f'plot {png}; trajectories in {out}/ (TUM); total {time.monotonic() - t_start:.1f} s')

@@ -39,6 +39,7 @@ class OdometryRun:
     stamps: List[float] = field(default_factory=list)
     poses: List[np.ndarray] = field(default_factory=list)
     seconds: List[float] = field(default_factory=list)
+    kiss_stamps: List[float] = field(default_factory=list)
     kiss_poses: List[np.ndarray] = field(default_factory=list)
     kiss_seconds: List[float] = field(default_factory=list)
     skipped: List[str] = field(default_factory=list)
@@ -205,27 +206,35 @@ def run_pipeline(scans: Iterable[InputScan], configs, crosscheck: bool = False,
             on_skip(scan.error)
             continue
         t0 = time.perf_counter()
+        res = None
         try:
             res = pipe.process(scan.points, scan.stamp_s, times=scan.times)
         except (ValueError, RegistrationError) as err:
             msg = f'{scan.name} at {scan.stamp_s:.3f} s: {err}; skipped'
             out.skipped.append(msg)
             on_skip(msg)
-            continue
-        out.seconds.append(time.perf_counter() - t0)
-        out.stamps.append(res.stamp_s)
-        out.poses.append(res.T_odom_sensor)
-        if crosscheck:
+        if res is not None:
+            out.seconds.append(time.perf_counter() - t0)
+            out.stamps.append(res.stamp_s)
+            out.poses.append(res.T_odom_sensor)
+        # kiss-icp sees every decoded scan, whether or not ours aligned it.
+        if crosscheck and scan.points.shape[0] > 0:
             use_t = p.deskew and scan.times is not None
             if kiss is None:
                 voxel = kiss_voxel or configs.node.get('crosscheck.voxel_size') or \
                     p.max_range / 100.0
                 kiss = KissIcpCrosscheck(max_range=p.max_range, min_range=p.min_range,
                                          voxel_size=voxel, deskew=use_t)
+            anchor = res.T_odom_sensor if res is not None else (
+                pipe.pose if pipe.pose is not None else pipe.T_initial)
             t1 = time.perf_counter()
-            T, _, _ = kiss.update(scan.points, res.T_odom_sensor,
-                                  scan.times if use_t else None)
+            try:
+                T, _, _ = kiss.update(scan.points, anchor, scan.times if use_t else None)
+            except (RuntimeError, ValueError) as err:
+                on_skip(f'{scan.name}: kiss-icp failed ({err})')
+                continue
             out.kiss_seconds.append(time.perf_counter() - t1)
+            out.kiss_stamps.append(scan.stamp_s)
             out.kiss_poses.append(T)
         if progress is not None:
             progress(out.total_input, total, out)
@@ -282,16 +291,23 @@ def run(args) -> int:
           f'{result.ms_per_scan:.1f} ms/scan; trajectory {out}')
     kiss_path = None
     if args.crosscheck:
-        kp = np.array(result.kiss_poses)
+        kp = np.array(result.kiss_poses).reshape(-1, 4, 4)
+        kstamps = np.array(result.kiss_stamps)
         kiss_path = sibling(out, 'kiss_icp', out.suffix)
-        write_trajectory(kiss_path, stamps, kp, args.format)
-        dt, dr = deviation(poses, kp)
+        write_trajectory(kiss_path, kstamps, kp, args.format)
+        # per-scan deviation on the scans both aligned
+        kidx = {round(t, 9): i for i, t in enumerate(kstamps)}
+        both = [(i, kidx[round(t, 9)]) for i, t in enumerate(stamps) if round(t, 9) in kidx]
+        bi = np.array([b[0] for b in both], dtype=int)
+        bk = np.array([b[1] for b in both], dtype=int)
+        dt, dr = deviation(poses[bi], kp[bk])
         dev_path = sibling(out, 'deviation', '.csv')
         with open(dev_path, 'w') as fh:
             fh.write('stamp,translation_m,rotation_deg\n')
-            for t, a, b in zip(stamps, dt, np.degrees(dr)):
+            for t, a, b in zip(stamps[bi], dt, np.degrees(dr)):
                 fh.write(f'{t:.9f},{a:.6f},{b:.6f}\n')
-        print(f'kiss-icp {result.kiss_ms_per_scan:.1f} ms/scan; trajectory {kiss_path}; '
+        print(f'kiss-icp: {len(kp)} scans, {result.kiss_ms_per_scan:.1f} ms/scan; trajectory '
+              f'{kiss_path}; '
               f'deviation from ours: mean {dt.mean():.4f} m, max {dt.max():.4f} m, final '
               f'{dt[-1]:.4f} m / {np.degrees(dr[-1]):.3f} deg ({dev_path})')
     gt = _ground_truth(args)
