@@ -53,6 +53,10 @@ class LocalMapConfig:
     insert_fraction: float = field(default=0.5, metadata={
         'doc': 'a scan is thinned to one point per (fraction x voxel_size) cell before insertion',
         'range': (0.01, 1.0)})
+    rebuild_fraction: float = field(default=0.0, metadata={
+        'doc': 'the registration target (k-d tree, features) is rebuilt from the map when the '
+               'points added or removed since the last rebuild exceed this fraction of it; '
+               '0 rebuilds after every scan', 'range': (0.0, 1.0)})
 
 
 @dataclass(frozen=True)
@@ -288,6 +292,10 @@ def _rank_in_group(sorted_keys: np.ndarray) -> np.ndarray:
     return np.arange(n) - np.maximum.accumulate(np.where(head, np.arange(n), 0))
 
 
+# columns of VoxelMap's per-point feature rows: normal, curvature, eigenvalues, covariance
+_F_NORMAL, _F_CURV, _F_EVALS, _F_COV, _F_WIDTH = slice(0, 3), 3, slice(4, 7), slice(7, 16), 16
+
+
 class VoxelMap:
     """Bounded voxel map of aligned scans (KISS-ICP, Vizzo et al. 2023, Sec. III-C).
 
@@ -295,12 +303,19 @@ class VoxelMap:
     so the map is not overwritten by every new scan); points farther than ``max_range``
     from the latest sensor position are dropped, and beyond ``max_points`` the oldest go.
     Points are stored in insertion order.
+
+    With ``keep_features`` the map also keeps local surface features (normal, curvature,
+    neighbourhood covariance and its eigenvalues) per point, computed once, when the point
+    has entered the map, from its k nearest map points (:meth:`compute_pending_features`),
+    so that the registration target is not re-featured every scan (the per-point
+    covariances of GICP odometry kept in the map, as in Koide et al., "Voxelized GICP for
+    fast and accurate 3D point cloud registration", ICRA 2021).
     """
 
-    def __init__(self, config: LocalMapConfig) -> None:
+    def __init__(self, config: LocalMapConfig, keep_features: bool = False) -> None:
         self.config = config
-        self.points = np.zeros((0, 3))
-        self._keys = np.zeros(0, dtype=np.int64)
+        self.keep_features = keep_features
+        self.clear()
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
@@ -308,12 +323,28 @@ class VoxelMap:
     def clear(self) -> None:
         self.points = np.zeros((0, 3))
         self._keys = np.zeros(0, dtype=np.int64)
+        self._feat = np.zeros((0, _F_WIDTH))
+        self._pending = np.zeros(0, dtype=bool)
 
-    def update(self, points_odom: np.ndarray, origin: np.ndarray) -> None:
-        """Insert aligned points (odom frame) seen from ``origin`` and apply the bounds."""
+    def set_points(self, points: np.ndarray) -> None:
+        """Replace the content (e.g. after reconfiguring); all features become pending."""
+        self.clear()
+        self.points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        self._keys = voxel_keys(self.points, self.config.voxel_size)
+        if self.keep_features:
+            self._feat = np.zeros((self.points.shape[0], _F_WIDTH))
+            self._pending = np.ones(self.points.shape[0], dtype=bool)
+
+    def update(self, points_odom: np.ndarray, origin: np.ndarray,
+               thinned: bool = False) -> Tuple[int, int]:
+        """Insert aligned points (odom frame) seen from ``origin`` and apply the bounds.
+
+        ``thinned``: the points are already one per (insert_fraction x voxel_size) cell.
+        Returns (points added, points removed).
+        """
         cfg = self.config
-        thin = first_per_voxel(points_odom, cfg.insert_fraction * cfg.voxel_size)
-        new = points_odom[thin]
+        new = points_odom if thinned else \
+            points_odom[first_per_voxel(points_odom, cfg.insert_fraction * cfg.voxel_size)]
         new_keys = voxel_keys(new, cfg.voxel_size)
         # existing points keep their voxel; new ones fill what is left of points_per_voxel
         uniq, counts = np.unique(self._keys, return_counts=True)
@@ -326,14 +357,78 @@ class VoxelMap:
             have = np.zeros(sk.shape[0], dtype=np.int64)
         accept = np.zeros(new.shape[0], dtype=bool)
         accept[order] = have + _rank_in_group(sk) < cfg.points_per_voxel
-        pts = np.concatenate([self.points, new[accept]])
-        keys = np.concatenate([self._keys, new_keys[accept]])
-        d2 = np.einsum('ij,ij->i', pts - origin, pts - origin)
-        keep = d2 <= cfg.max_range ** 2
-        pts, keys = pts[keep], keys[keep]
-        if pts.shape[0] > cfg.max_points:
-            pts, keys = pts[-cfg.max_points:], keys[-cfg.max_points:]
-        self.points, self._keys = pts, keys
+        added = int(accept.sum())
+        self.points = np.concatenate([self.points, new[accept]])
+        self._keys = np.concatenate([self._keys, new_keys[accept]])
+        if self.keep_features:
+            self._feat = np.concatenate([self._feat, np.zeros((added, _F_WIDTH))])
+            self._pending = np.concatenate([self._pending, np.ones(added, dtype=bool)])
+        d = self.points - origin
+        keep = np.einsum('ij,ij->i', d, d) <= cfg.max_range ** 2
+        kept = np.flatnonzero(keep)
+        if kept.shape[0] > cfg.max_points:         # the oldest go first
+            keep[kept[:-cfg.max_points]] = False
+        removed = int(keep.shape[0] - keep.sum())
+        if removed:
+            self.points, self._keys = self.points[keep], self._keys[keep]
+            if self.keep_features:
+                self._feat, self._pending = self._feat[keep], self._pending[keep]
+        return added, removed
+
+    @property
+    def num_pending(self) -> int:
+        """Points whose features are not computed yet."""
+        return int(np.count_nonzero(self._pending)) if self.keep_features else 0
+
+    def features(self) -> Any:
+        """The per-point features as a core ``LocalFeatures`` viewing the map's arrays.
+
+        Rows of points that entered since the last :meth:`compute_pending_features` are
+        zero until that call fills them in place.
+        """
+        from .geometry import LocalFeatures
+        if not self.keep_features:
+            raise RuntimeError('this VoxelMap keeps no features (keep_features=False)')
+        f = self._feat
+        return LocalFeatures(f[:, _F_NORMAL], f[:, _F_CURV], f[:, _F_COV].reshape(-1, 3, 3),
+                             f[:, _F_EVALS])
+
+    def compute_pending_features(self, tree: Any, k: int, viewpoint: np.ndarray,
+                                 workers: int = 1) -> int:
+        """PCA features of the pending points from their ``k`` nearest map points.
+
+        ``tree`` is a k-d tree over exactly :attr:`points` (e.g. the one the registration
+        target built); normals are oriented towards ``viewpoint`` (the sensor position);
+        curvature is the surface variation of Pauly, Gross and Kobbelt 2002. Returns the
+        number of points featured.
+        """
+        from .geometry import symmetric_eig3
+        rows = np.flatnonzero(self._pending)
+        if rows.shape[0] == 0:
+            return 0
+        k = int(min(k, self.points.shape[0]))
+        q = self.points[rows]
+        f = self._feat
+        if k < 3:
+            f[rows] = 0.0
+            f[rows, 2] = 1.0
+            f[rows, 7::4] = 1e-6
+        else:
+            _, idx = tree.query(q, k=k, workers=workers)
+            nb = self.points[idx.reshape(rows.shape[0], k)]
+            d = nb - nb.mean(axis=1, keepdims=True)
+            cov = np.matmul(d.transpose(0, 2, 1), d) / k
+            evals, normals = symmetric_eig3(cov)
+            evals = np.clip(evals, 0.0, None)
+            flip = np.einsum('ij,ij->i', normals, np.asarray(viewpoint, dtype=float) - q) < 0
+            normals[flip] *= -1
+            total = evals.sum(axis=1)
+            f[rows, _F_NORMAL] = normals
+            f[rows, _F_CURV] = np.where(total > 0, evals[:, 0] / np.maximum(total, 1e-300), 0.0)
+            f[rows, _F_EVALS] = evals
+            f[rows, _F_COV] = cov.reshape(-1, 9)
+        self._pending[rows] = False
+        return int(rows.shape[0])
 
 
 # --------------------------------------------------------------------------- the pipeline
@@ -351,6 +446,7 @@ class ScanResult:
     timing: Dict[str, float]           # seconds: preprocess, register, map, total
     first: bool = False
     index: int = 0
+    source_rows: Optional[np.ndarray] = None   # rows of ``points`` registered (None: all)
 
     @property
     def rmse(self) -> float:
@@ -362,6 +458,8 @@ class ScanResult:
         if reg is None or reg.correspondences is None or len(reg.correspondences) == 0:
             return np.zeros((0, 5))
         rows = np.asarray(reg.correspondences)[:, 0].astype(np.intp)
+        if self.source_rows is not None:
+            rows = self.source_rows[rows]
         xyz = transform_points(self.T_odom_sensor, self.points[rows])
         return np.column_stack([xyz, np.asarray(reg.residuals, dtype=float),
                                 np.asarray(reg.weights, dtype=float)])
@@ -402,7 +500,14 @@ class ScanPipeline:
             if self._model is None:
                 self._model = load_model(self.config.model_path)
             self._model_target = self._reg.prepare_target(self._model)
-        self.map = VoxelMap(self.config.local_map)
+        # Incremental local map: the target is the map as it is (sampling.apply_to: source),
+        # so its features are kept per point by the map instead of recomputed every scan.
+        self.incremental = (self.config.reference == 'local_map' and not self.planar
+                            and self.registration_config.sampling_apply_to == 'source')
+        m = self._reg.metric
+        needs = bool(m.needs_target_normals or m.needs_covariances
+                     or self._reg._needs_source_features())
+        self.map = VoxelMap(self.config.local_map, keep_features=self.incremental and needs)
 
     def reconfigure(self, registration: RegistrationConfig, config: PipelineConfig) -> bool:
         """Swap configurations; keeps tracking unless the reference changed. True if reset."""
@@ -418,11 +523,44 @@ class ScanPipeline:
         if must_reset:
             self.reset()
         else:
-            self.map.points = map_points
-            self.map._keys = voxel_keys(map_points, config.local_map.voxel_size)
+            self.map.set_points(map_points)
             if self._last_points is not None and self.config.reference == 'previous':
                 self._target = self._reg.prepare_target(self._last_points)
+            elif self.config.reference == 'local_map' and len(self.map):
+                self._target = self._prepare_map_target(self.pose[:3, 3])
         return must_reset
+
+    def _prepare_map_target(self, origin: np.ndarray) -> Any:
+        self._map_changes, self._target_size = 0, len(self.map)
+        return self._prepare_map_target_now(origin)
+
+    def _prepare_map_target_now(self, origin: np.ndarray) -> Any:
+        """The registration target for the local map.
+
+        Incremental mode hands the map's kept features and its voxel edge to the core
+        (which uses them as given: the target is not sampled) and features only the points
+        that entered since the last scan, with the k-d tree the target built anyway.
+        """
+        if not self.incremental:
+            return self._reg.prepare_target(self.map.points)
+        edge = self.config.local_map.voxel_size
+        if not self.map.keep_features:
+            return self._reg.prepare_target(self.map.points, resolution=edge)
+        feats = self.map.features()
+        target = self._reg.prepare_target(self.map.points, features=feats, resolution=edge)
+        level = target.levels[0]
+        if self.map.num_pending:
+            if level.features is not feats or len(level) != len(self.map):
+                # the core did not keep the given arrays: feature the map, then prepare again
+                from scipy.spatial import cKDTree
+                self.map.compute_pending_features(cKDTree(self.map.points),
+                                                  self.registration_config.features.k_neighbors,
+                                                  origin)
+                return self._reg.prepare_target(self.map.points, features=self.map.features(),
+                                                resolution=edge)
+            self.map.compute_pending_features(
+                level.tree, self.registration_config.features.k_neighbors, origin)
+        return target
 
     def reset(self) -> None:
         """Forget the trajectory and the map; the next scan starts at ``initial_pose``."""
@@ -436,6 +574,7 @@ class ScanPipeline:
         self.count = 0
         self._last_points: Optional[np.ndarray] = None
         self._target = None
+        self._map_changes, self._target_size = 0, 0
         self.map.clear()
 
     @property
@@ -541,6 +680,12 @@ class ScanPipeline:
             else self.predict(stamp_s)
         if self.planar:
             guess = project_planar(guess)
+        source, source_rows = pts, None
+        if self.incremental:
+            # one point per map insertion cell: registered, and inserted into the map
+            lm = self.config.local_map
+            source_rows = first_per_voxel(pts, lm.insert_fraction * lm.voxel_size)
+            source = pts[source_rows]
         t1 = time.perf_counter()
         result = None
         pose = guess
@@ -553,7 +698,7 @@ class ScanPipeline:
                 result = self._reg.register(pts, self._target, init_T_target_source=init)
                 pose = self.pose @ result.T_target_source
             else:
-                result = self._reg.register(pts, self._target, init_T_target_source=guess)
+                result = self._reg.register(source, self._target, init_T_target_source=guess)
                 pose = result.T_target_source
         if self.planar:
             pose = project_planar(pose)
@@ -571,14 +716,18 @@ class ScanPipeline:
             self._last_points = pts
             self._target = self._reg.prepare_target(pts)
         elif self.config.reference == 'local_map':
-            self.map.update(transform_points(pose, pts), pose[:3, 3])
-            self._target = self._reg.prepare_target(self.map.points)
+            added, removed = self.map.update(transform_points(pose, source), pose[:3, 3],
+                                             thinned=source_rows is not None)
+            self._map_changes += added + removed
+            if self._target is None or self._map_changes > \
+                    self.config.local_map.rebuild_fraction * self._target_size:
+                self._target = self._prepare_map_target(pose[:3, 3])
         t3 = time.perf_counter()
         self.count += 1
         return ScanResult(
             stamp_s=stamp_s, T_odom_sensor=pose.copy(), registration=result, points=pts,
             num_input=int(np.asarray(points).shape[0]), num_valid=int(pts.shape[0]),
-            initial_guess=guess, first=first, index=self.count - 1,
+            initial_guess=guess, first=first, index=self.count - 1, source_rows=source_rows,
             timing={'preprocess': t1 - t0, 'register': t2 - t1, 'map': t3 - t2,
                     'total': t3 - t0})
 

@@ -1,0 +1,30 @@
+# LiDAR odometry against the node's local map (reference: local_map): single-level GICP.
+# The map is already voxelised and keeps per-point covariances, so only the scan is sampled
+# (apply_to: source) and the target's features are used as the map gives them. The constant-
+# velocity prior starts each scan close, so one level at the map's voxel edge suffices and the
+# gate is 2 voxel edges (KISS-ICP, Vizzo et al. 2023, Sec. III-B, gates at 3 sigma of the
+# prior's error instead). See bench/odometry.py and bench/node_throughput.py for the figures.
+/**:
+  ros__parameters:
+    sampling:
+      method: voxel
+      apply_to: source
+    matching:
+      method: closest_point
+    weighting:
+      method: constant
+    rejection:
+      methods: [max_distance]
+      max_distance:
+        factor: 2.0
+    metric: plane_to_plane
+    solver: gauss_newton
+    features:
+      k_neighbors: 10
+      covariance_epsilon: 1.0e-3
+    convergence:
+      max_iterations: 30
+      translation_tol: 1.0e-4
+      rotation_tol: 1.0e-4
+    schedule:
+      scales: [1.0]
