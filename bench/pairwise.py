@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import zlib
 import time
 
 import numpy as np
@@ -113,7 +114,7 @@ def main(argv=None) -> int:
         for angle in args.angles:
             for shift in args.shifts:
                 for trial in range(args.trials):
-                    seed = hash((a_name, b_name, angle, shift, trial)) % 2**32
+                    seed = zlib.crc32(f"{a_name}{b_name}{angle}{shift}{trial}".encode())
                     init = perturb(T_gt, source, angle, shift, seed)
                     for name, fn in ms.items():
                         t0 = time.perf_counter()

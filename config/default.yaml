@@ -1,4 +1,7 @@
-# The default (see README: chosen by the bunny and LiDAR benchmarks): coarse-to-fine GICP.
+# The default, chosen by measurement (bench/pairwise.py on the 23 bunny pairs, the outdoor
+# LiDAR pair): coarse-to-fine generalized ICP (Segal 2009) with a trimmed gate (Chetverikov
+# 2002) and Cauchy weights on a MAD scale; lengths are automatic (voxel for ~8000 points,
+# gate 5 voxels, levels at 4x, 2x, 1x).
 /**:
   ros__parameters:
     sampling:
@@ -7,9 +10,13 @@
     matching:
       method: closest_point
     weighting:
-      method: constant
+      method: cauchy
+      cauchy:
+        scale_estimate: mad
     rejection:
-      methods: [max_distance]
+      methods: [max_distance, trimmed]
+      trimmed:
+        ratio: 0.8
     metric: plane_to_plane
     solver: gauss_newton
     features:
