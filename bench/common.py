@@ -50,7 +50,8 @@ def overlap(target: np.ndarray, source_in_target: np.ndarray, radius: float = 0.
 
 
 def bunny_pairs(scans, poses, min_overlap: float = 0.3):
-    """Scan pairs (target, source, T_target_source, overlap) overlapping by at least
+    """
+    Scan pairs (target, source, T_target_source, overlap) overlapping by at least
     ``min_overlap`` both ways (23 pairs); the earlier scan of the list is the target."""
     from rangereg_ros.core.geometry import invert, transform_points
     out = []
@@ -65,7 +66,8 @@ def bunny_pairs(scans, poses, min_overlap: float = 0.3):
 
 
 def perturb(T_target_source, source, angle_deg, shift_m, seed):
-    """Rotate the true pose by ``angle_deg`` about a random axis through the aligned
+    """
+    Rotate the true pose by ``angle_deg`` about a random axis through the aligned
     source's centroid and shift it by ``shift_m`` in a random direction."""
     rng = np.random.default_rng(seed)
     axis = rng.normal(size=3)

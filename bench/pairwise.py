@@ -1,4 +1,5 @@
-"""Pairwise registration benchmark on the Stanford bunny (issue 2).
+"""
+Pairwise registration benchmark on the Stanford bunny (issue 2).
 
 Runs our presets and the peers (small_gicp, Open3D; from the benchmark venv, see
 ``make bench-venv``) on the same 23 scan pairs (overlap >= 30 % both ways) and the same

@@ -140,7 +140,8 @@ def test_io_pcd_round_trip(tmp_path, cloud, mode):
 
 
 def _tiny_lzf(data: bytes) -> bytes:
-    """An independent LZF writer for the test: runs of a repeated byte become overlapping
+    """
+    An independent LZF writer for the test: runs of a repeated byte become overlapping
     back-references (offset 1), everything else literals."""
     out, i, lit = bytearray(), 0, bytearray()
 

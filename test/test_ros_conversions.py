@@ -20,7 +20,8 @@ CODES = {'i1': 1, 'u1': 2, 'i2': 3, 'u2': 4, 'i4': 5, 'u4': 6, 'f4': 7, 'f8': 8}
 
 def build_cloud(columns, fmt, offsets=None, point_step=None, width=None, height=1,
                 row_pad=0, bigendian=False, counts=None, flavour='rclpy', stamp=(12, 5)):
-    """Build a PointCloud2 by hand, the way drivers lay them out.
+    """
+    Build a PointCloud2 by hand, the way drivers lay them out.
 
     ``columns`` maps field name -> (N,) or (N, count) values, ``fmt`` name -> numpy code.
     """

@@ -1,4 +1,5 @@
-"""``rangereg``: one entry point, one module per subcommand.
+"""
+``rangereg``: one entry point, one module per subcommand.
 
 Each subcommand module defines ``add_parser(subparsers)`` (returning its parser) and
 ``run(args) -> int``. Errors the user can fix (bad files, bad configuration, bad

@@ -1,4 +1,5 @@
-"""The registration core: numpy and scipy only, never ROS.
+"""
+The registration core: numpy and scipy only, never ROS.
 
 Stages (Rusinkiewicz and Levoy 2001), one module each with a registry of named variants:
 :mod:`.sampling` (SAMPLERS), :mod:`.matching` (MATCHERS), :mod:`.weighting` (WEIGHTERS),

@@ -1,4 +1,5 @@
-"""LZF (liblzf) decompression and a small compressor, as used by PCD ``binary_compressed``.
+"""
+LZF (liblzf) decompression and a small compressor, as used by PCD ``binary_compressed``.
 
 The LZF stream is a sequence of chunks, each starting with a control byte ``c``:
 ``c < 32``: a literal run of ``c + 1`` bytes follows; otherwise a back-reference of length

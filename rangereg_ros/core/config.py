@@ -1,4 +1,5 @@
-"""One configuration schema for Python, YAML presets and ROS parameters.
+"""
+One configuration schema for Python, YAML presets and ROS parameters.
 
 The schema is a tree of sections. Stage sections (``sampling``, ``matching``,
 ``weighting``, ``rejection``) hold the selected variant name(s) plus the parameters of
@@ -259,7 +260,8 @@ _APPLY_TO = ('source', 'target', 'both')
 
 
 class RegistrationConfig:
-    """The complete ICP configuration. Build with :func:`default_config`, ``from_dict`` or
+    """
+    The complete ICP configuration. Build with :func:`default_config`, ``from_dict`` or
     :func:`load_config`; change with :meth:`updated` (nested dict) or :meth:`with_overrides`
     (flat dotted names)."""
 
@@ -454,7 +456,8 @@ def split_core_keys(params: Dict[str, Any]) -> Tuple[Dict[str, Any], Dict[str, A
 
 def load_config(preset_or_path: Optional[str] = None,
                 overrides: Optional[Dict[str, Any]] = None) -> RegistrationConfig:
-    """Load a preset by name or a YAML file, then apply flat dotted overrides.
+    """
+    Load a preset by name or a YAML file, then apply flat dotted overrides.
 
     Keys outside the core schema (ROS-only keys such as ``reference``) are ignored here,
     so one file serves ``--params-file`` and the core.

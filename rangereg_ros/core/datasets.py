@@ -21,7 +21,8 @@ def _quat_xyzw_to_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
 
 
 def read_bun_conf(path) -> Dict[str, Transform]:
-    """Scan -> world poses ``T_world_scan`` from a Stanford ``bun.conf``.
+    """
+    Scan -> world poses ``T_world_scan`` from a Stanford ``bun.conf``.
 
     The file's ``bmesh f tx ty tz qx qy qz qw`` lines map a scan point as
     ``p_world = R(q)^T p + t`` (the verified convention of the shared data's PROVENANCE.md;

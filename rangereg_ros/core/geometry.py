@@ -14,7 +14,8 @@ PARALLEL_QUERY_MIN = 2000
 
 
 def query_workers(n_queries: int, k: int = 1) -> int:
-    """Threads for a k-d tree query: one below ~2000 point-neighbour lookups, where
+    """
+    Threads for a k-d tree query: one below ~2000 point-neighbour lookups, where
     starting threads costs more than it saves (measured on 2 cores), else all."""
     return -1 if n_queries * k >= PARALLEL_QUERY_MIN else 1
 
@@ -279,7 +280,8 @@ def voxel_count(points: Points, voxel_size: float) -> int:
 
 
 def voxel_size_for_count(points: Points, target: int) -> float:
-    """Voxel edge giving about ``target`` occupied voxels.
+    """
+    Voxel edge giving about ``target`` occupied voxels.
 
     Samples of a surface occupy ``N(v) ~ A / v^2`` voxels, so two secant steps on
     ``log N`` against ``log v`` from a bounding-box guess land close to the target.

@@ -1,4 +1,5 @@
-"""The ICP loop (Besl and McKay 1992) over the six Rusinkiewicz-Levoy (2001) stages.
+"""
+The ICP loop (Besl and McKay 1992) over the six Rusinkiewicz-Levoy (2001) stages.
 
 ``Registration`` composes one variant per stage from a :class:`RegistrationConfig`;
 ``prepare_target`` builds the target's search structures once (per schedule level), and
@@ -27,7 +28,8 @@ from .types import as_points, Correspondences, FloatArray, RegistrationError, Tr
 
 @dataclass(frozen=True)
 class Degeneracy:
-    """Conditioning of the final normal equations.
+    """
+    Conditioning of the final normal equations.
 
     Rotation is scaled by the source's RMS radius so that all six (or three) directions
     are in metres; ``weak_directions`` are the unit twists (rx, ry, rz, tx, ty, tz) whose
@@ -48,7 +50,8 @@ class Degeneracy:
 
 @dataclass(frozen=True)
 class RegistrationResult:
-    """Outcome of one registration.
+    """
+    Outcome of one registration.
 
     ``T_target_source`` maps source points into the target frame. ``rmse`` is the RMS of
     the metric's residuals over the final inlier pairs [m] (lower is better); ``fitness``
@@ -135,7 +138,8 @@ class Registration:
     def prepare_target(self, target: Any, normals: Optional[FloatArray] = None,
                        organized_shape=None, features: Optional[LocalFeatures] = None,
                        resolution: float = 0.0) -> PreparedTargets:
-        """Build search structures and features for every schedule level.
+        """
+        Build search structures and features for every schedule level.
 
         ``features`` (normals, covariances, ... per target point, e.g. cached by a map) are
         used as they are when the target is not sampled; ``resolution`` [m] overrides the
@@ -309,7 +313,8 @@ class Registration:
         return [out[i] for i in range(len(scales))]
 
     def _prepare_source(self, src, source_normals, scale, res):
-        """Sample the source and compute the features the stages need.
+        """
+        Sample the source and compute the features the stages need.
 
         Voxel sampling keeps a regular cloud, so features come from the sampled points
         (as small_gicp does); sparse samplers (random, uniform, normal-space, stable)

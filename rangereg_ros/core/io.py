@@ -1,4 +1,5 @@
-"""Point cloud, mesh and transform files: PLY, PCD, XYZ/CSV/TXT, KITTI .bin, OBJ, STL.
+"""
+Point cloud, mesh and transform files: PLY, PCD, XYZ/CSV/TXT, KITTI .bin, OBJ, STL.
 
 PLY goes through ``plyfile``; the other formats are parsed here. Every reader drops points
 with NaN/inf coordinates (``Cloud.dropped`` counts them and a warning says so), raises
@@ -43,7 +44,8 @@ _NORMAL_NAMES = (('nx', 'ny', 'nz'), ('normal_x', 'normal_y', 'normal_z'))
 
 @dataclass
 class Cloud:
-    """A point cloud read from a file.
+    """
+    A point cloud read from a file.
 
     ``points`` (N, 3) float64 (z = 0 when the file is 2D, then ``dim`` is 2); ``normals``
     (N, 3) or None; ``fields`` holds every other per-point field by name (intensity, time,
@@ -177,7 +179,8 @@ _PLY_SCALARS = {'char': 'i1', 'int8': 'i1', 'uchar': 'u1', 'uint8': 'u1', 'short
 
 
 def _read_ply_ascii_fast(path: Path, raw: bytes, keep_invalid: bool) -> Optional[Cloud]:
-    """Vectorised reader for the common ASCII PLY layout, or None to let plyfile read it.
+    """
+    Vectorised reader for the common ASCII PLY layout, or None to let plyfile read it.
 
     Applies when the vertex element comes first with scalar properties only and is followed
     by at most a face element with one ``vertex_indices`` list; later elements (such as the
@@ -311,7 +314,8 @@ def _read_ply(path: Path, keep_invalid: bool) -> Cloud:
 def write_ply(path: PathLike, points, fields: Optional[Dict[str, np.ndarray]] = None,
               faces=None, binary: bool = True, normals=None, dtype='float32',
               byte_order: str = '<') -> None:
-    """Write points (N, 3) (with optional normals, per-point ``fields`` and triangle ``faces``).
+    """
+    Write points (N, 3) (with optional normals, per-point ``fields`` and triangle ``faces``).
 
     ``binary`` selects binary (``byte_order`` '<' little or '>' big endian) or ASCII;
     ``dtype`` is the coordinate type ('float32' or 'float64').
@@ -817,7 +821,8 @@ _READERS = {'ply': _read_ply, 'pcd': _read_pcd, 'text': _read_text, 'bin': _read
 
 
 def read_cloud(path: PathLike, keep_invalid: bool = False) -> Cloud:
-    """Read a point cloud (PLY, PCD, XYZ/CSV/TXT, KITTI .bin, or mesh vertices of OBJ/STL).
+    """
+    Read a point cloud (PLY, PCD, XYZ/CSV/TXT, KITTI .bin, or mesh vertices of OBJ/STL).
 
     Points with NaN/inf coordinates are dropped unless ``keep_invalid`` (then an organized
     PCD keeps its full grid).
@@ -856,7 +861,8 @@ def read_mesh(path: PathLike) -> TriangleMesh:
 
 
 def read_model(source: Union[PathLike, Model]) -> Model:
-    """A registration target from a file or a primitive spec string.
+    """
+    A registration target from a file or a primitive spec string.
 
     Files with faces give a :class:`TriangleMesh`, other files a :class:`PointSet` (with the
     file's normals when it has them); ``'sphere:radius=0.5,center=0;0;0'`` and the other
@@ -881,7 +887,8 @@ def read_model(source: Union[PathLike, Model]) -> Model:
 
 
 def write_cloud(path: PathLike, points, fields=None, normals=None, **kwargs) -> None:
-    """Write points to a file whose extension selects the format (.ply .pcd .xyz/.csv/.txt .bin).
+    """
+    Write points to a file whose extension selects the format (.ply .pcd .xyz/.csv/.txt .bin).
     """
     fmt = _format_of(path)
     if fmt == 'ply':
@@ -904,7 +911,8 @@ def write_cloud(path: PathLike, points, fields=None, normals=None, **kwargs) -> 
 # ------------------------------------------------------------------------------------------
 
 def read_transform(path: PathLike, check_rigid: bool = True, tol: float = 1e-4) -> np.ndarray:
-    """Read a 4x4 (or 3x4) matrix written as rows of numbers; returns (4, 4) float64.
+    """
+    Read a 4x4 (or 3x4) matrix written as rows of numbers; returns (4, 4) float64.
 
     Separators may be spaces, tabs or commas, '#' starts a comment. With ``check_rigid`` the
     rotation block must be orthonormal with determinant +1 (within ``tol``) and the last row

@@ -1,4 +1,5 @@
-"""Stage 2 of Rusinkiewicz-Levoy (2001): pairing source points with the target.
+"""
+Stage 2 of Rusinkiewicz-Levoy (2001): pairing source points with the target.
 
 A :class:`PreparedTarget` holds what is expensive to build once per target (k-d tree,
 normals, curvature, covariances, a range image); matchers are cheap value objects.
@@ -19,7 +20,8 @@ from .types import Correspondences, FloatArray, Normals, Points
 
 
 class PreparedTarget:
-    """A registration target with its search structures and surface features.
+    """
+    A registration target with its search structures and surface features.
 
     ``points`` is the (possibly down-sampled) target cloud. When the target is an
     analytic or mesh model (``model``), closest-point queries go to the model itself
@@ -74,7 +76,8 @@ class PreparedTarget:
 
     @property
     def boundary(self) -> np.ndarray:
-        """Points on the border of the sampled surface (Turk and Levoy 1994).
+        """
+        Points on the border of the sampled surface (Turk and Levoy 1994).
 
         A point is on the border when the centroid of its neighbours, projected into the
         tangent plane, lies far from it compared to the neighbourhood radius.
@@ -123,7 +126,8 @@ class _Checked:
 @MATCHERS.register('closest_point')
 @dataclass(frozen=True)
 class ClosestPointMatcher(_Checked):
-    """The closest target point (Besl and McKay 1992), by k-d tree (Zhang 1994).
+    """
+    The closest target point (Besl and McKay 1992), by k-d tree (Zhang 1994).
 
     For mesh and analytic targets the exact closest point on the model is used.
     """
@@ -144,7 +148,8 @@ class ClosestPointMatcher(_Checked):
 @MATCHERS.register('normal_shooting')
 @dataclass(frozen=True)
 class NormalShootingMatcher(_Checked):
-    """Normal shooting (Chen and Medioni 1992): the target point nearest the line through
+    """
+    Normal shooting (Chen and Medioni 1992): the target point nearest the line through
     the source point along its normal, among its ``k`` nearest target points."""
 
     k: int = field(default=10, metadata={'doc': 'candidates per source point', 'range': (1, 100)})
@@ -170,7 +175,8 @@ class NormalShootingMatcher(_Checked):
 @MATCHERS.register('projection')
 @dataclass(frozen=True)
 class ProjectionMatcher(_Checked):
-    """Reverse calibration (Blais and Levine 1995): project each source point into the
+    """
+    Reverse calibration (Blais and Levine 1995): project each source point into the
     target's range image and pair it with the point stored in that pixel.
 
     ``camera`` chooses the projection: ``spherical`` (spinning LiDAR, azimuth/elevation
@@ -271,7 +277,8 @@ class ProjectionMatcher(_Checked):
 @MATCHERS.register('compatible')
 @dataclass(frozen=True)
 class CompatibleMatcher(_Checked):
-    """Matching using invariants: the closest of the ``k`` nearest target points whose
+    """
+    Matching using invariants: the closest of the ``k`` nearest target points whose
     normal and curvature agree with the source point's (Pulli 1999; Sharp, Lee and
     Wehe 2002 use curvature and other invariants to restrict candidates)."""
 

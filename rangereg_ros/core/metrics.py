@@ -1,4 +1,5 @@
-"""Stage 5 of Rusinkiewicz-Levoy (2001): the error metric.
+"""
+Stage 5 of Rusinkiewicz-Levoy (2001): the error metric.
 
 A metric gives per-pair scalar residuals (metres, used by weighting, rejection and the
 RMSE) and the Gauss-Newton system ``H dxi = -g`` for a left perturbation
@@ -96,7 +97,8 @@ class PointToPlaneMetric:
 @METRICS.register('symmetric')
 @dataclass(frozen=True)
 class SymmetricMetric:
-    """Symmetric objective ``sum w ((R p + t - q) . (R n_p + n_q))^2`` (Rusinkiewicz 2019).
+    """
+    Symmetric objective ``sum w ((R p + t - q) . (R n_p + n_q))^2`` (Rusinkiewicz 2019).
 
     ``linearized`` uses the paper's rotate-both-halves linearisation (Sec. 3.2, Eq. 9) and
     composition; ``gauss_newton`` differentiates the residual exactly.
@@ -156,7 +158,8 @@ def _oriented_sum(ns, nt):
 @METRICS.register('plane_to_plane')
 @dataclass(frozen=True)
 class PlaneToPlaneMetric:
-    """Generalized ICP: ``sum e^T (C_q + R C_p R^T)^-1 e``, ``e = q - (R p + t)``
+    """
+    Generalized ICP: ``sum e^T (C_q + R C_p R^T)^-1 e``, ``e = q - (R p + t)``
     (Segal, Haehnel and Thrun 2009, Eq. 2); covariances are plane-like (Sec. III.B)."""
 
     solvers = ITERATIVE

@@ -1,4 +1,5 @@
-"""Registration targets: every geometric data type of Besl & McKay 1992 with exact closest points.
+"""
+Registration targets: every geometric data type of Besl & McKay 1992 with exact closest points.
 
 Besl & McKay, "A Method for Registration of 3-D Shapes", PAMI 14(2), 1992, Sec. III lists the
 representations a model shape may take: point sets, line segment sets (polylines), triangle
@@ -47,7 +48,8 @@ __all__ = [
 
 @dataclass
 class ClosestPoints:
-    """Answer of :meth:`Model.closest_points` for N queries.
+    """
+    Answer of :meth:`Model.closest_points` for N queries.
 
     ``normals`` are unit surface normals at the closest points; for 2D models the in-plane
     normal, for 3D curves the unit vector from the closest point towards the query (zero on the
@@ -147,7 +149,8 @@ class Model:
 # ------------------------------------------------------------------------------------------
 
 class PointSet(Model):
-    """A point set (Besl & McKay Sec. III.A): closest point by k-d tree.
+    """
+    A point set (Besl & McKay Sec. III.A): closest point by k-d tree.
 
     Normals are the given ones or, if none are given, PCA normals of the 15 nearest
     neighbours (estimated on first use).
@@ -211,7 +214,8 @@ def _pca_normals_2d(points: Array, tree: cKDTree, k: int = 8) -> Array:
 
 
 class _PrimitiveIndex:
-    """Exact nearest-primitive search over bounding spheres, grouped into radius classes.
+    """
+    Exact nearest-primitive search over bounding spheres, grouped into radius classes.
 
     A primitive j with bounding sphere (c_j, rho_j) is at least ``|q - c_j| - rho_j`` away,
     so within a class of largest radius R a k-nearest-centre search can stop once the k-th
@@ -286,7 +290,8 @@ class _PrimitiveIndex:
 
 
 def closest_point_on_segments(q: Array, a: Array, b: Array) -> Tuple[Array, Array]:
-    """Closest points on segments ``a-b`` to ``q`` (all (N, 3)) and the parameters t in [0, 1].
+    """
+    Closest points on segments ``a-b`` to ``q`` (all (N, 3)) and the parameters t in [0, 1].
 
     Besl & McKay Sec. III.B: the projection onto the line, clamped to the segment.
     """
@@ -300,7 +305,8 @@ def closest_point_on_segments(q: Array, a: Array, b: Array) -> Tuple[Array, Arra
 
 def closest_point_on_triangles(p: Array, a: Array, b: Array, c: Array
                                ) -> Tuple[Array, Array]:
-    """Closest points on triangles ``abc`` to ``p`` (all (N, 3)) and barycentrics (N, 3).
+    """
+    Closest points on triangles ``abc`` to ``p`` (all (N, 3)) and barycentrics (N, 3).
 
     Voronoi-region tests of Ericson 2005, Sec. 5.1.5 (ClosestPtPointTriangle), evaluated for all
     rows at once; the first region whose test holds wins, as in the sequential original.
@@ -355,7 +361,8 @@ def closest_point_on_triangles(p: Array, a: Array, b: Array, c: Array
 
 
 class Polyline(Model):
-    """A line-segment set (Besl & McKay Sec. III.B): polylines or arbitrary segment lists.
+    """
+    A line-segment set (Besl & McKay Sec. III.B): polylines or arbitrary segment lists.
 
     ``vertices`` (V, 2) or (V, 3); ``segments`` (S, 2) vertex indices, or None for the
     polyline through the vertices in order (``closed`` adds the last-to-first segment).
@@ -436,7 +443,8 @@ class Polyline(Model):
 
 
 class TriangleMesh(Model):
-    """A triangle set (Besl & McKay Sec. III.C) with exact point-triangle closest points.
+    """
+    A triangle set (Besl & McKay Sec. III.C) with exact point-triangle closest points.
 
     Normals of a closest point are the face normal of its triangle (right-handed with the
     vertex order). Vertex normals are area-weighted averages of face normals.
@@ -706,7 +714,8 @@ class _ImplicitModel(Model):
         return x, conv
 
     def _constrained(self, q: Array, x0: Array) -> Array:
-        """Fallback: SLSQP on min |x - q|^2 s.t. f(x) = 0, one query at a time.
+        """
+        Fallback: SLSQP on min |x - q|^2 s.t. f(x) = 0, one query at a time.
 
         Used where Newton did not converge or ended farther than its seed (e.g. at the
         creases of a superquadric with an exponent above 1, where f is not twice
@@ -778,7 +787,8 @@ class _ImplicitModel(Model):
 
 
 class ImplicitSurface(_ImplicitModel):
-    """An implicit surface ``f(x) = 0`` in 3D with its gradient (Besl & McKay Sec. III.F).
+    """
+    An implicit surface ``f(x) = 0`` in 3D with its gradient (Besl & McKay Sec. III.F).
 
     ``f`` and ``grad`` map (N, 3) to (N,) and (N, 3); ``hessian`` (N, 3, 3) is optional (central
     differences of ``grad`` otherwise, which only affects the convergence rate, not the
@@ -840,7 +850,8 @@ class ImplicitSurface(_ImplicitModel):
     @staticmethod
     def cylinder(center=(0, 0, 0), axis=(0, 0, 1), radius: float = 1.0, height: float = 2.0,
                  exact: bool = True) -> 'ImplicitSurface':
-        """Infinite circular cylinder about ``axis`` through ``center``.
+        """
+        Infinite circular cylinder about ``axis`` through ``center``.
 
         ``height`` only bounds the part sampled for seeds and by :meth:`sample_points`.
         """
@@ -935,7 +946,8 @@ class ImplicitSurface(_ImplicitModel):
     @staticmethod
     def superquadric(center=(0, 0, 0), radii=(1.0, 1.0, 1.0), e1: float = 0.5,
                      e2: float = 0.5, rotation=None, rotvec=None) -> 'ImplicitSurface':
-        """Superellipsoid (Barr 1981): ``F = ((|x/a1|^(2/e2) + |y/a2|^(2/e2))^(e2/e1)``
+        """
+        Superellipsoid (Barr 1981): ``F = ((|x/a1|^(2/e2) + |y/a2|^(2/e2))^(e2/e1)``
         ``+ |z/a3|^(2/e1))`` and ``f = F^(e1/2) - 1`` (a radial, degree-1 form of the same zero
         set). Exponents ``e1`` (north-south) and ``e2`` (east-west) in (0, 2].
         """
@@ -988,7 +1000,8 @@ class ImplicitSurface(_ImplicitModel):
 
 
 class ImplicitCurve(_ImplicitModel):
-    """An implicit plane curve ``f(x, y) = 0`` with its gradient (Besl & McKay Sec. III.F).
+    """
+    An implicit plane curve ``f(x, y) = 0`` with its gradient (Besl & McKay Sec. III.F).
 
     As :class:`ImplicitSurface` in 2D: ``f`` (N, 2) -> (N,), ``grad`` (N, 2) -> (N, 2),
     ``bounds`` 2-vectors. Queries may be (N, 2) or (N, 3) (z is the distance off the plane);
@@ -1231,7 +1244,8 @@ class _ParametricModel(Model):
 
 
 class ParametricCurve(_ParametricModel):
-    """A parametric curve ``x(u)``, u in ``domain`` = (lo, hi), in 2D or 3D (B&M Sec. III.D).
+    """
+    A parametric curve ``x(u)``, u in ``domain`` = (lo, hi), in 2D or 3D (B&M Sec. III.D).
 
     ``x(u)`` maps (N,) to (N, dim); ``dx(u)`` is dx/du (N, dim); ``d2x`` is optional (central
     differences of ``dx`` otherwise). ``periodic`` wraps u (a closed curve), otherwise u is
@@ -1294,7 +1308,8 @@ class ParametricCurve(_ParametricModel):
 
 
 class ParametricSurface(_ParametricModel):
-    """A parametric surface ``x(u, v)`` on a rectangular domain (Besl & McKay Sec. III.E).
+    """
+    A parametric surface ``x(u, v)`` on a rectangular domain (Besl & McKay Sec. III.E).
 
     ``x(u, v)`` maps two (N,) arrays to (N, 3); ``dx(u, v)`` returns the pair (x_u, x_v);
     ``d2x(u, v)`` the triple (x_uu, x_uv, x_vv), optional. ``domain`` is ((u0, u1), (v0, v1));
@@ -1451,7 +1466,8 @@ PRIMITIVES: List[str] = list(_FORMS)
 
 
 def primitive(name: str, form: Optional[str] = None, **params) -> Model:
-    """Build a named analytic primitive.
+    """
+    Build a named analytic primitive.
 
     ``name`` is one of :data:`PRIMITIVES`; ``form`` is 'implicit' (the default where it
     exists) or 'parametric'; ``params`` are the keyword arguments of the constructor, e.g.
@@ -1483,7 +1499,8 @@ def is_primitive_spec(text: str) -> bool:
 
 
 def parse_primitive_spec(spec: str) -> Model:
-    """Build a primitive from ``'name:key=value,key=v1;v2;v3,...'``.
+    """
+    Build a primitive from ``'name:key=value,key=v1;v2;v3,...'``.
 
     Vectors separate components by ';' (or spaces); ``form=parametric`` selects the parametric
     form. Example: ``'sphere:radius=0.5,center=0;0;0'``, ``'torus:major_radius=1,

@@ -1,4 +1,5 @@
-"""A registry of named variants per ICP stage.
+"""
+A registry of named variants per ICP stage.
 
 Each variant is a dataclass whose fields are its hyperparameters; a field's ``metadata``
 may hold ``doc`` (one line), ``range`` ((lo, hi), inclusive) and ``choices``. The

@@ -1,4 +1,5 @@
-"""Stage 4 of Rusinkiewicz-Levoy (2001): rejecting outlier pairs.
+"""
+Stage 4 of Rusinkiewicz-Levoy (2001): rejecting outlier pairs.
 
 Rejectors return a keep-mask; the configured list is applied in order, each on the pairs
 the previous ones kept (libpointmatcher's multiplicative outlier weights, as booleans).
@@ -28,7 +29,8 @@ class Rejector(Protocol):
 
 @dataclass
 class RejectionContext:
-    """What rejectors may need besides the pairs: the level scale, the sampled source
+    """
+    What rejectors may need besides the pairs: the level scale, the sampled source
     (transformed) for reciprocity, and the prepared target for boundaries."""
 
     scale: float
@@ -45,7 +47,8 @@ class _Checked:
 @REJECTORS.register('max_distance')
 @dataclass(frozen=True)
 class MaxDistanceRejector(_Checked):
-    """Pairs farther apart than a gate (Zhang 1994's fixed distance threshold).
+    """
+    Pairs farther apart than a gate (Zhang 1994's fixed distance threshold).
 
     The gate is ``max_distance`` [m], or, when that is 0, ``factor`` times the
     registration's resolution (the voxel edge); both are scaled by the schedule level.
@@ -125,7 +128,8 @@ class NormalAngleRejector(_Checked):
 @REJECTORS.register('boundary')
 @dataclass(frozen=True)
 class BoundaryRejector(_Checked):
-    """Pairs whose target point lies on the target's border (Turk and Levoy 1994), which
+    """
+    Pairs whose target point lies on the target's border (Turk and Levoy 1994), which
     otherwise drag partially overlapping scans together."""
 
     def __call__(self, corr, ctx):
@@ -143,7 +147,8 @@ class BoundaryRejector(_Checked):
 @REJECTORS.register('one_to_one')
 @dataclass(frozen=True)
 class OneToOneRejector(_Checked):
-    """Reciprocal pairs only: the source point must also be the matched target point's
+    """
+    Reciprocal pairs only: the source point must also be the matched target point's
     nearest source point (Pajdla and Van Gool 1995's reciprocal correspondence)."""
 
     def __call__(self, corr, ctx):
@@ -157,7 +162,8 @@ class OneToOneRejector(_Checked):
 @REJECTORS.register('inconsistent_pairs')
 @dataclass(frozen=True)
 class InconsistentPairsRejector(_Checked):
-    """Pairs inconsistent with their neighbours (Dorai, Wang, Jain and Johnson 1998).
+    """
+    Pairs inconsistent with their neighbours (Dorai, Wang, Jain and Johnson 1998).
 
     A rigid motion preserves distances, so for pairs (p_i, q_i) and (p_j, q_j) the
     discrepancy ``| |p_i - p_j| - |q_i - q_j| |`` is small for correct pairs. Each pair is

@@ -1,4 +1,5 @@
-"""Stage 1 of Rusinkiewicz-Levoy (2001): selecting the points that take part.
+"""
+Stage 1 of Rusinkiewicz-Levoy (2001): selecting the points that take part.
 
 Every sampler maps a cloud (points, optional normals) to the indices it keeps; ``scale``
 is the coarse-to-fine schedule's multiplier of metric sizes (voxel edge).
@@ -73,7 +74,8 @@ class RandomSampler(_Checked):
 @SAMPLERS.register('voxel')
 @dataclass(frozen=True)
 class VoxelSampler(_Checked):
-    """One point per voxel (the point nearest the voxel centroid).
+    """
+    One point per voxel (the point nearest the voxel centroid).
 
     ``voxel_size`` 0 (the default) picks the edge from the target so that about
     ``target_points`` voxels are occupied, which suits a 15 cm bunny and a 100 m LiDAR
@@ -92,7 +94,8 @@ class VoxelSampler(_Checked):
 @SAMPLERS.register('normal_space')
 @dataclass(frozen=True)
 class NormalSpaceSampler(_Checked):
-    """Normal-space sampling: spread samples evenly over buckets of normal direction.
+    """
+    Normal-space sampling: spread samples evenly over buckets of normal direction.
 
     Rusinkiewicz and Levoy 2001, Sec. 3: points are bucketed by the angular position of
     their normal and the samples are drawn round-robin from the buckets, so that small
@@ -131,7 +134,8 @@ class NormalSpaceSampler(_Checked):
 @SAMPLERS.register('covariance')
 @dataclass(frozen=True)
 class CovarianceSampler(_Checked):
-    """Stable sampling for point-to-plane ICP (Gelfand, Ikemoto, Rusinkiewicz, Levoy 2003).
+    """
+    Stable sampling for point-to-plane ICP (Gelfand, Ikemoto, Rusinkiewicz, Levoy 2003).
 
     Each point contributes the constraint ``v = [p x n, n]`` (Sec. 3, Eq. 5). Points are
     chosen greedily so that the six eigen-directions of ``C = sum v v^T`` are constrained

@@ -1,4 +1,5 @@
-"""Stage 6 of Rusinkiewicz-Levoy (2001): minimising the error metric.
+"""
+Stage 6 of Rusinkiewicz-Levoy (2001): minimising the error metric.
 
 Closed forms for point-to-point (all weighted, all return proper rotations):
 ``svd`` (Arun, Huang and Blostein 1987; Umeyama 1991), ``quaternion`` (Horn 1987),
@@ -86,7 +87,8 @@ class SVDSolver(_ClosedForm):
 @SOLVERS.register('quaternion')
 @dataclass(frozen=True)
 class QuaternionSolver(_ClosedForm):
-    """Unit quaternion (Horn 1987, Sec. 4): the eigenvector of the largest eigenvalue of
+    """
+    Unit quaternion (Horn 1987, Sec. 4): the eigenvector of the largest eigenvalue of
     the symmetric 4x4 matrix N built from the cross-covariance; quaternion (w, x, y, z)."""
 
     def rotation(self, p0, q0, w):
@@ -114,7 +116,8 @@ def _quat_wxyz_to_matrix(w, x, y, z):
 @SOLVERS.register('orthonormal')
 @dataclass(frozen=True)
 class OrthonormalSolver(_ClosedForm):
-    """Orthonormal matrices (Horn, Hilden and Negahdaripour 1988): ``R = M (M^T M)^-1/2``
+    """
+    Orthonormal matrices (Horn, Hilden and Negahdaripour 1988): ``R = M (M^T M)^-1/2``
     with ``M = sum w q p^T`` (Eq. 5), the orthonormal factor of the polar decomposition.
 
     ``(M^T M)^-1/2`` is not formed explicitly (squaring ``M`` loses half the digits on
@@ -151,7 +154,8 @@ class OrthonormalSolver(_ClosedForm):
 @SOLVERS.register('dual_quaternion')
 @dataclass(frozen=True)
 class DualQuaternionSolver(_ClosedForm):
-    """Dual quaternions (Walker, Shao and Volz 1991, Sec. 3): rotation and translation
+    """
+    Dual quaternions (Walker, Shao and Volz 1991, Sec. 3): rotation and translation
     in one eigenproblem. Quaternions are (x, y, z, w) here, as in the paper; points enter
     as pure quaternions of half their coordinates (Eq. 30-33)."""
 
@@ -217,7 +221,8 @@ def _W(v: FloatArray) -> FloatArray:
 @SOLVERS.register('linearized')
 @dataclass(frozen=True)
 class LinearizedSolver:
-    """One linear least-squares solve per pairing with ``R ~ I + [omega]x`` (Low 2004),
+    """
+    One linear least-squares solve per pairing with ``R ~ I + [omega]x`` (Low 2004),
     projected back onto SO(3); the symmetric metric uses its own linearisation."""
 
     closed_form = False

@@ -30,7 +30,8 @@ class FileFormatError(ValueError):
 
 @dataclass
 class Correspondences:
-    """Pairs between sampled source points and the target.
+    """
+    Pairs between sampled source points and the target.
 
     ``source_idx`` indexes the (sampled) source cloud; ``target_points`` and
     ``target_normals`` are the matched target locations (for a point set the target

@@ -1,4 +1,5 @@
-"""Stage 3 of Rusinkiewicz-Levoy (2001): weighting the pairs.
+"""
+Stage 3 of Rusinkiewicz-Levoy (2001): weighting the pairs.
 
 A weighter maps per-pair residuals ``r`` (metres, from the error metric) to weights in
 [0, 1]. The robust kernels are the IRLS weights ``w(r) = rho'(r) / r`` of M-estimators

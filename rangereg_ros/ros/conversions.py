@@ -1,4 +1,5 @@
-"""Duck-typed message <-> numpy conversions (rclpy messages and rosbags dataclasses alike).
+"""
+Duck-typed message <-> numpy conversions (rclpy messages and rosbags dataclasses alike).
 
 ``sensor_msgs_py`` is not available here and asserts ``isinstance`` anyway; these functions
 read only the field names that rclpy and rosbags share (``fields``, ``point_step``,
@@ -99,7 +100,8 @@ def _field_table(msg: Any) -> Dict[str, Tuple[int, str, int]]:
 
 
 def cloud_fields(msg: Any, names: Sequence[str]) -> Dict[str, np.ndarray]:
-    """Decode the named fields of a PointCloud2 to (N,) arrays (first element if count > 1).
+    """
+    Decode the named fields of a PointCloud2 to (N,) arrays (first element if count > 1).
 
     Handles any field order and padding, ``row_step > width * point_step`` (organised
     clouds), big-endian data and every PointField datatype. Rows are ordered row-major.
@@ -162,7 +164,8 @@ def cloud_field_names(msg: Any) -> Tuple[str, ...]:
 
 
 def _times_to_relative_seconds(t: np.ndarray, stamp_s: float) -> np.ndarray:
-    """Per-point times -> seconds relative to the header stamp.
+    """
+    Per-point times -> seconds relative to the header stamp.
 
     Integer fields are nanoseconds (Ouster ``t``). Floating-point values are seconds: absolute
     (Hesai ``timestamp``: the stamp is subtracted) when they lie nearer the stamp than zero
@@ -246,7 +249,8 @@ def points_to_cloud(points: np.ndarray, header: Any = None, **extra: np.ndarray)
 
 # --------------------------------------------------------------------------- LaserScan
 def scan_to_points(msg: Any, max_ranges: int = 1_000_000) -> CloudData:
-    """LaserScan -> (N, 3) points in the scan plane (z = 0), with per-beam times.
+    """
+    LaserScan -> (N, 3) points in the scan plane (z = 0), with per-beam times.
 
     Beams outside ``[range_min, range_max]`` or not finite are dropped (REP 117). Times are
     ``i * time_increment`` seconds after the header stamp.

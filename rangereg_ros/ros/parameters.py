@@ -1,4 +1,5 @@
-"""ROS parameters generated from the core schemas, with the same dotted names.
+"""
+ROS parameters generated from the core schemas, with the same dotted names.
 
 Every key of :class:`~rangereg_ros.core.config.RegistrationConfig`,
 :class:`~rangereg_ros.core.odometry.PipelineConfig` and (when the nonrigid module is present)
@@ -107,7 +108,8 @@ def descriptor(spec: ParamSpec, read_only: bool = False) -> ParameterDescriptor:
 
 
 def preset_path(name: str) -> Optional[Path]:
-    """Resolve a preset name or YAML path; None for the built-in defaults.
+    """
+    Resolve a preset name or YAML path; None for the built-in defaults.
 
     ``default`` falls back to the schema defaults when no ``default`` preset is installed.
     """
@@ -138,7 +140,8 @@ def _flat(nested: Dict[str, Any], prefix: str = '') -> Dict[str, Any]:
 
 
 class ParameterSchema:
-    """The node's full parameter set for one preset: specs, defaults and validation.
+    """
+    The node's full parameter set for one preset: specs, defaults and validation.
 
     Parameters
     ----------

@@ -1,4 +1,5 @@
-"""The ``scan_aligner`` node: range scans in, sensor pose, odometry and residuals out.
+"""
+The ``scan_aligner`` node: range scans in, sensor pose, odometry and residuals out.
 
 A thin rclpy layer over :class:`rangereg_ros.core.odometry.ScanPipeline` (the same code path
 as ``rangereg odometry``). Interface (relative names, remappable):
