@@ -37,7 +37,7 @@ def read_points(path: Path) -> np.ndarray:
 
 
 def bunny():
-    """(scans by name, T_world_scan by name) of the Stanford bunny."""
+    """Return (scans by name, T_world_scan by name) of the Stanford bunny."""
     from rangereg_ros.core.datasets import read_bun_conf
     poses = read_bun_conf(BUNNY / 'bun.conf')
     return {n: read_points(BUNNY / f'{n}.ply') for n in BUNNY_SCANS}, poses
@@ -51,8 +51,11 @@ def overlap(target: np.ndarray, source_in_target: np.ndarray, radius: float = 0.
 
 def bunny_pairs(scans, poses, min_overlap: float = 0.3):
     """
-    Scan pairs (target, source, T_target_source, overlap) overlapping by at least
-    ``min_overlap`` both ways (23 pairs); the earlier scan of the list is the target."""
+    Return the scan pairs overlapping by at least ``min_overlap`` both ways (23 pairs).
+
+    Each pair is (target, source, T_target_source, overlap); the earlier scan of the list is
+    the target.
+    """
     from rangereg_ros.core.geometry import invert, transform_points
     out = []
     for i, a in enumerate(BUNNY_SCANS):
@@ -67,8 +70,11 @@ def bunny_pairs(scans, poses, min_overlap: float = 0.3):
 
 def perturb(T_target_source, source, angle_deg, shift_m, seed):
     """
-    Rotate the true pose by ``angle_deg`` about a random axis through the aligned
-    source's centroid and shift it by ``shift_m`` in a random direction."""
+    Rotate the true pose by ``angle_deg`` and shift it by ``shift_m``.
+
+    The rotation is about a random axis through the aligned source's centroid, the shift is
+    in a random direction.
+    """
     rng = np.random.default_rng(seed)
     axis = rng.normal(size=3)
     axis /= np.linalg.norm(axis)
@@ -83,7 +89,7 @@ def perturb(T_target_source, source, angle_deg, shift_m, seed):
 
 
 def errors(T, T_ref):
-    """(translation error [m], rotation error [deg])."""
+    """Return (translation error [m], rotation error [deg])."""
     E = np.linalg.inv(T_ref) @ T
     return float(np.linalg.norm(E[:3, 3])), float(np.degrees(
         np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1))))

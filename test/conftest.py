@@ -43,7 +43,7 @@ def assert_transform_close(T, T_ref, trans_tol, rot_tol_deg):
 
 def room_scan(T_world_sensor, n_az=360, n_el=32, noise=0.002, seed=0):
     """
-    A LiDAR-like scan of a 8 x 6 x 3 m room with bumpy walls, in the sensor frame.
+    Simulate a LiDAR-like scan of a 8 x 6 x 3 m room with bumpy walls, in the sensor frame.
 
     Rays on a spherical grid (random azimuth phase per scan, as real sensors jitter) hit
     the box walls; each hit is moved along the wall normal by a smooth bump so that the

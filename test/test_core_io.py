@@ -141,8 +141,11 @@ def test_io_pcd_round_trip(tmp_path, cloud, mode):
 
 def _tiny_lzf(data: bytes) -> bytes:
     """
-    An independent LZF writer for the test: runs of a repeated byte become overlapping
-    back-references (offset 1), everything else literals."""
+    Compress with an independent LZF writer for the test.
+
+    Runs of a repeated byte become overlapping back-references (offset 1), everything else
+    literals.
+    """
     out, i, lit = bytearray(), 0, bytearray()
 
     def flush():

@@ -14,7 +14,7 @@ MESH = DATA_DIR / 'stanford_bunny_scans' / 'reconstruction' / 'bun_zipper_res2.p
 
 
 def _queries(rng, lo, hi, n_near, n_far, surface=None, noise=0.05):
-    """Queries near (samples of the model plus noise) and far (a box 3x the model's)."""
+    """Return queries near (samples of the model plus noise) and far (a box 3x the model's)."""
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     c, ext = 0.5 * (lo + hi), np.maximum(hi - lo, 1e-3)
     far = c + (rng.random((n_far, lo.size)) - 0.5) * 3 * ext
@@ -215,7 +215,7 @@ def test_models_mesh_normals_area_and_sampling():
 # -- implicit models ------------------------------------------------------------------------
 
 def _generic(model_exact):
-    """The same implicit surface without its closed form: Newton from the seeds."""
+    """Build the same implicit surface without its closed form: Newton from the seeds."""
     m = model_exact
     return type(m)(m.f, m.grad, (m._lo, m._hi), hessian=m.hessian, sampler=m._sampler,
                    name=m.name + '_generic')

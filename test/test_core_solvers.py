@@ -64,8 +64,11 @@ def test_closed_forms_agree_on_noisy_weighted_data(seed):
 @pytest.mark.parametrize('name', CLOSED)
 def test_reflection_is_never_returned(name):
     """
-    Mirror-image data: the least-squares orthogonal matrix is a reflection (det -1);
-    every solver must return the best proper rotation instead (Umeyama 1991)."""
+    Never return a reflection on mirror-image data (Umeyama 1991).
+
+    The least-squares orthogonal matrix is a reflection (det -1); every solver must return
+    the best proper rotation instead.
+    """
     rng = np.random.default_rng(7)
     p = rng.normal(size=(40, 3))
     q = p * np.array([1.0, 1.0, -1.0])            # reflection through z = 0

@@ -469,7 +469,7 @@ def test_use_sim_time_follows_clock(make, rng):
 
 
 def laser_scan(i, stamp):
-    """A 2-D scan of a 12 x 8 m room with a box, from the planar pose of sensor_pose(i)."""
+    """Simulate a 2-D scan of a 12 x 8 m room with a box from the planar pose of sensor_pose(i)."""
     T = sensor_pose(i)
     x0, y0, yaw = T[0, 3], T[1, 3], math.atan2(T[1, 0], T[0, 0])
     angles = -math.pi + 2 * math.pi / 720 * np.arange(720)

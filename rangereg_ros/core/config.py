@@ -155,7 +155,7 @@ class StageConfig:
             self.registry.get(n)   # raises ConfigError naming the known variants
 
     def selected(self) -> Any:
-        """The configured variant instance(s)."""
+        """Return the configured variant instance(s)."""
         if self.multiple:
             return tuple(self.options[n] for n in self.method)
         return self.options[self.method]
@@ -261,9 +261,11 @@ _APPLY_TO = ('source', 'target', 'both')
 
 class RegistrationConfig:
     """
-    The complete ICP configuration. Build with :func:`default_config`, ``from_dict`` or
-    :func:`load_config`; change with :meth:`updated` (nested dict) or :meth:`with_overrides`
-    (flat dotted names)."""
+    The complete ICP configuration.
+
+    Build with :func:`default_config`, ``from_dict`` or :func:`load_config`; change with
+    :meth:`updated` (nested dict) or :meth:`with_overrides` (flat dotted names).
+    """
 
     def __init__(self) -> None:
         from . import matching, metrics, rejection, sampling, solvers, weighting
@@ -483,5 +485,5 @@ def load_config(preset_or_path: Optional[str] = None,
 
 
 def default_config() -> RegistrationConfig:
-    """The schema's built-in defaults (not a preset)."""
+    """Return the schema's built-in defaults (not a preset)."""
     return RegistrationConfig().validate()

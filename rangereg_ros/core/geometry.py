@@ -15,8 +15,11 @@ PARALLEL_QUERY_MIN = 2000
 
 def query_workers(n_queries: int, k: int = 1) -> int:
     """
-    Threads for a k-d tree query: one below ~2000 point-neighbour lookups, where
-    starting threads costs more than it saves (measured on 2 cores), else all."""
+    Choose the number of threads for a k-d tree query.
+
+    One below ~2000 point-neighbour lookups, where starting threads costs more than it saves
+    (measured on 2 cores), else all.
+    """
     return -1 if n_queries * k >= PARALLEL_QUERY_MIN else 1
 
 
@@ -42,7 +45,7 @@ def invert(T: Transform) -> Transform:
 
 
 def skew(v: FloatArray) -> FloatArray:
-    """Cross-product matrices: (..., 3) -> (..., 3, 3), ``skew(a) @ b == a x b``."""
+    """Build cross-product matrices: (..., 3) -> (..., 3, 3), ``[a]x @ b == a x b``."""
     v = np.asarray(v, dtype=float)
     out = np.zeros(v.shape[:-1] + (3, 3))
     out[..., 0, 1] = -v[..., 2]
@@ -90,7 +93,7 @@ def rotation_angle(R: FloatArray) -> float:
 
 
 def transform_error(T: Transform, T_ref: Transform) -> Tuple[float, float]:
-    """(translation error [m], rotation error [rad]) of ``T`` against ``T_ref``."""
+    """Return (translation error [m], rotation error [rad]) of ``T`` against ``T_ref``."""
     E = invert(T_ref) @ T
     return float(np.linalg.norm(E[:3, 3])), rotation_angle(E[:3, :3])
 
@@ -253,7 +256,7 @@ def _voxel_keys(points: Points, voxel_size: float) -> np.ndarray:
 
 
 def voxel_downsample(points: Points, voxel_size: float) -> np.ndarray:
-    """Indices of one point per voxel: the point nearest its voxel's centroid (sorted)."""
+    """Return indices of one point per voxel: the point nearest its voxel's centroid (sorted)."""
     n = points.shape[0]
     if voxel_size <= 0 or n == 0:
         return np.arange(n)

@@ -80,7 +80,7 @@ class RegistrationResult:
         return int(self.correspondences.shape[0])
 
     def summary(self) -> Dict[str, Any]:
-        """JSON-ready summary (the CLI's ``--json``)."""
+        """Return a JSON-ready summary, as the CLI's ``--json`` prints it."""
         return {'T_target_source': self.T_target_source.tolist(), 'converged': self.converged,
                 'iterations': self.iterations, 'rmse': self.rmse, 'fitness': self.fitness,
                 'num_correspondences': self.num_correspondences, 'time_s': self.time_s,
@@ -124,7 +124,7 @@ class Registration:
         return min((r.gate(resolution, scale) for r in self._gates), default=np.inf)
 
     def resolution(self, points) -> float:
-        """The registration's length scale [m]: the voxel edge (given or automatic)."""
+        """Return the registration's length scale [m]: the voxel edge (given or automatic)."""
         explicit = getattr(self.sampler, 'voxel_size', 0.0)
         if explicit:
             return float(explicit)

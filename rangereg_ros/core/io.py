@@ -862,7 +862,7 @@ def read_mesh(path: PathLike) -> TriangleMesh:
 
 def read_model(source: Union[PathLike, Model]) -> Model:
     """
-    A registration target from a file or a primitive spec string.
+    Load a registration target from a file or a primitive spec string.
 
     Files with faces give a :class:`TriangleMesh`, other files a :class:`PointSet` (with the
     file's normals when it has them); ``'sphere:radius=0.5,center=0;0;0'`` and the other
@@ -887,9 +887,7 @@ def read_model(source: Union[PathLike, Model]) -> Model:
 
 
 def write_cloud(path: PathLike, points, fields=None, normals=None, **kwargs) -> None:
-    """
-    Write points to a file whose extension selects the format (.ply .pcd .xyz/.csv/.txt .bin).
-    """
+    """Write points to a file whose extension picks the format (.ply .pcd .xyz/.csv/.txt .bin)."""
     fmt = _format_of(path)
     if fmt == 'ply':
         write_ply(path, points, fields=fields, normals=normals, **kwargs)

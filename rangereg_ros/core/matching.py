@@ -149,8 +149,11 @@ class ClosestPointMatcher(_Checked):
 @dataclass(frozen=True)
 class NormalShootingMatcher(_Checked):
     """
-    Normal shooting (Chen and Medioni 1992): the target point nearest the line through
-    the source point along its normal, among its ``k`` nearest target points."""
+    Normal shooting (Chen and Medioni 1992).
+
+    Pairs each source point with the target point nearest the line through the source point
+    along its normal, among its ``k`` nearest target points.
+    """
 
     k: int = field(default=10, metadata={'doc': 'candidates per source point', 'range': (1, 100)})
     needs_source_normals = True
@@ -176,8 +179,10 @@ class NormalShootingMatcher(_Checked):
 @dataclass(frozen=True)
 class ProjectionMatcher(_Checked):
     """
-    Reverse calibration (Blais and Levine 1995): project each source point into the
-    target's range image and pair it with the point stored in that pixel.
+    Reverse calibration (Blais and Levine 1995): pairing through the target's range image.
+
+    Each source point is projected into the target's range image and paired with the point
+    stored in that pixel.
 
     ``camera`` chooses the projection: ``spherical`` (spinning LiDAR, azimuth/elevation
     pixels), ``pinhole`` (intrinsics ``fx fy cx cy``) or ``organized`` (the target cloud's
@@ -278,9 +283,12 @@ class ProjectionMatcher(_Checked):
 @dataclass(frozen=True)
 class CompatibleMatcher(_Checked):
     """
-    Matching using invariants: the closest of the ``k`` nearest target points whose
-    normal and curvature agree with the source point's (Pulli 1999; Sharp, Lee and
-    Wehe 2002 use curvature and other invariants to restrict candidates)."""
+    Matching using invariants (Pulli 1999; Sharp, Lee and Wehe 2002).
+
+    Pairs each source point with the closest of its ``k`` nearest target points whose normal
+    and curvature agree with the source point's (Sharp, Lee and Wehe 2002 use curvature and
+    other invariants to restrict candidates).
+    """
 
     k: int = field(default=8, metadata={'doc': 'candidates per source point', 'range': (1, 100)})
     max_normal_angle: float = field(default=0.785, metadata={

@@ -159,8 +159,11 @@ def _oriented_sum(ns, nt):
 @dataclass(frozen=True)
 class PlaneToPlaneMetric:
     """
-    Generalized ICP: ``sum e^T (C_q + R C_p R^T)^-1 e``, ``e = q - (R p + t)``
-    (Segal, Haehnel and Thrun 2009, Eq. 2); covariances are plane-like (Sec. III.B)."""
+    Generalized ICP (Segal, Haehnel and Thrun 2009).
+
+    Minimizes ``sum e^T (C_q + R C_p R^T)^-1 e``, ``e = q - (R p + t)`` (Eq. 2); the
+    covariances are plane-like (Sec. III.B).
+    """
 
     solvers = ITERATIVE
     needs_source_normals = False

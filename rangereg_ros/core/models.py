@@ -79,7 +79,11 @@ def _unit(v: Array) -> Tuple[Array, Array]:
 
 
 def _towards(q: Array, p: Array, scale: float) -> Array:
-    """Unit vectors from p to q, zero where q lies on the model (within 1e-12 of its size)."""
+    """
+    Return unit vectors from p to q.
+
+    They are zero where q lies on the model (within 1e-12 of its size).
+    """
     u, n = _unit(q - p)
     u[n <= 1e-12 * scale] = 0.0
     return u
@@ -403,7 +407,7 @@ class Polyline(Model):
 
     @classmethod
     def from_segments(cls, starts, ends) -> 'Polyline':
-        """A segment set from matching start and end points, each (S, 2) or (S, 3)."""
+        """Build a segment set from matching start and end points, each (S, 2) or (S, 3)."""
         s = np.asarray(starts, dtype=np.float64)
         e = np.asarray(ends, dtype=np.float64)
         if s.shape != e.shape or s.ndim != 2:
@@ -643,7 +647,7 @@ class _ImplicitModel(Model):
         return pts[keep]
 
     def seeds(self) -> Array:
-        """The dense zero-set sampling that starts every closest-point search, (M, d)."""
+        """Return the dense zero-set sampling that starts every closest-point search, (M, d)."""
         if self._seeds is None:
             self._seeds = self._zero_set_samples(self.seed_spacing)
             self._seed_tree = cKDTree(self._seeds)
@@ -776,7 +780,7 @@ class _ImplicitModel(Model):
                              np.full(q.shape[0], -1, dtype=np.intp))
 
     def value(self, points: Array) -> Array:
-        """f at ``points`` (N, d)."""
+        """Evaluate f at ``points`` (N, d)."""
         return self.f(np.asarray(points, dtype=np.float64)[:, :self.dim])
 
     def sample_points(self, spacing: float) -> Array:
@@ -801,7 +805,7 @@ class ImplicitSurface(_ImplicitModel):
 
     @staticmethod
     def plane(point=(0, 0, 0), normal=(0, 0, 1), size: float = 1.0) -> 'ImplicitSurface':
-        """The infinite plane through ``point``; ``size`` is the square sampled for seeds."""
+        """Build the infinite plane through ``point``; ``size`` is the square sampled for seeds."""
         p, R = _vec(point, 3, 'point'), _frame_from_axis(normal)
         nrm = R[:, 2]
         half = 0.5 * float(size)
@@ -947,9 +951,11 @@ class ImplicitSurface(_ImplicitModel):
     def superquadric(center=(0, 0, 0), radii=(1.0, 1.0, 1.0), e1: float = 0.5,
                      e2: float = 0.5, rotation=None, rotvec=None) -> 'ImplicitSurface':
         """
-        Superellipsoid (Barr 1981): ``F = ((|x/a1|^(2/e2) + |y/a2|^(2/e2))^(e2/e1)``
-        ``+ |z/a3|^(2/e1))`` and ``f = F^(e1/2) - 1`` (a radial, degree-1 form of the same zero
-        set). Exponents ``e1`` (north-south) and ``e2`` (east-west) in (0, 2].
+        Build a superellipsoid (Barr 1981).
+
+        ``F = ((|x/a1|^(2/e2) + |y/a2|^(2/e2))^(e2/e1) + |z/a3|^(2/e1))`` and
+        ``f = F^(e1/2) - 1`` (a radial, degree-1 form of the same zero set). Exponents ``e1``
+        (north-south) and ``e2`` (east-west) in (0, 2].
         """
         c, R = _vec(center, 3, 'center'), _rotation(rotation, rotvec)
         a = _vec(radii, 3, 'radii')
@@ -1493,7 +1499,11 @@ def primitive(name: str, form: Optional[str] = None, **params) -> Model:
 
 
 def is_primitive_spec(text: str) -> bool:
-    """True when ``text`` looks like ``name`` or ``name:key=value,...`` of a known primitive."""
+    """
+    Tell whether ``text`` is a primitive spec.
+
+    True when it looks like ``name`` or ``name:key=value,...`` of a known primitive.
+    """
     head = str(text).split(':', 1)[0].strip().lower()
     return head in _FORMS and ('/' not in str(text)) and ('\\' not in str(text))
 

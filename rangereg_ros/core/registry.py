@@ -37,7 +37,7 @@ class Registry(Generic[T]):
         return deco
 
     def names(self) -> List[str]:
-        """Registered names, in registration order."""
+        """Return the registered names, in registration order."""
         return list(self._classes)
 
     def __contains__(self, name: str) -> bool:

@@ -30,8 +30,11 @@ class Rejector(Protocol):
 @dataclass
 class RejectionContext:
     """
-    What rejectors may need besides the pairs: the level scale, the sampled source
-    (transformed) for reciprocity, and the prepared target for boundaries."""
+    What rejectors may need besides the pairs.
+
+    The level scale, the sampled source (transformed) for reciprocity, and the prepared target
+    for boundaries.
+    """
 
     scale: float
     source: np.ndarray
@@ -129,8 +132,10 @@ class NormalAngleRejector(_Checked):
 @dataclass(frozen=True)
 class BoundaryRejector(_Checked):
     """
-    Pairs whose target point lies on the target's border (Turk and Levoy 1994), which
-    otherwise drag partially overlapping scans together."""
+    Rejects pairs whose target point lies on the target's border (Turk and Levoy 1994).
+
+    Such pairs otherwise drag partially overlapping scans together.
+    """
 
     def __call__(self, corr, ctx):
         target = ctx.target
@@ -148,8 +153,10 @@ class BoundaryRejector(_Checked):
 @dataclass(frozen=True)
 class OneToOneRejector(_Checked):
     """
-    Reciprocal pairs only: the source point must also be the matched target point's
-    nearest source point (Pajdla and Van Gool 1995's reciprocal correspondence)."""
+    Keeps reciprocal pairs only (Pajdla and Van Gool 1995's reciprocal correspondence).
+
+    The source point must also be the matched target point's nearest source point.
+    """
 
     def __call__(self, corr, ctx):
         if len(corr) == 0:

@@ -88,8 +88,11 @@ class SVDSolver(_ClosedForm):
 @dataclass(frozen=True)
 class QuaternionSolver(_ClosedForm):
     """
-    Unit quaternion (Horn 1987, Sec. 4): the eigenvector of the largest eigenvalue of
-    the symmetric 4x4 matrix N built from the cross-covariance; quaternion (w, x, y, z)."""
+    Unit quaternion (Horn 1987, Sec. 4).
+
+    The rotation is the eigenvector of the largest eigenvalue of the symmetric 4x4 matrix N
+    built from the cross-covariance; quaternion (w, x, y, z).
+    """
 
     def rotation(self, p0, q0, w):
         S = (p0 * w[:, None]).T @ q0
@@ -117,8 +120,10 @@ def _quat_wxyz_to_matrix(w, x, y, z):
 @dataclass(frozen=True)
 class OrthonormalSolver(_ClosedForm):
     """
-    Orthonormal matrices (Horn, Hilden and Negahdaripour 1988): ``R = M (M^T M)^-1/2``
-    with ``M = sum w q p^T`` (Eq. 5), the orthonormal factor of the polar decomposition.
+    Orthonormal matrices (Horn, Hilden and Negahdaripour 1988).
+
+    ``R = M (M^T M)^-1/2`` with ``M = sum w q p^T`` (Eq. 5), the orthonormal factor of the
+    polar decomposition.
 
     ``(M^T M)^-1/2`` is not formed explicitly (squaring ``M`` loses half the digits on
     nearly degenerate sets); the polar factor comes from the scaled Newton iteration
@@ -155,9 +160,11 @@ class OrthonormalSolver(_ClosedForm):
 @dataclass(frozen=True)
 class DualQuaternionSolver(_ClosedForm):
     """
-    Dual quaternions (Walker, Shao and Volz 1991, Sec. 3): rotation and translation
-    in one eigenproblem. Quaternions are (x, y, z, w) here, as in the paper; points enter
-    as pure quaternions of half their coordinates (Eq. 30-33)."""
+    Dual quaternions (Walker, Shao and Volz 1991, Sec. 3).
+
+    Rotation and translation in one eigenproblem. Quaternions are (x, y, z, w) here, as in
+    the paper; points enter as pure quaternions of half their coordinates (Eq. 30-33).
+    """
 
     def rotation(self, p0, q0, w):
         # Not used: the dual-quaternion form solves R and t together; see solve().
@@ -222,8 +229,11 @@ def _W(v: FloatArray) -> FloatArray:
 @dataclass(frozen=True)
 class LinearizedSolver:
     """
-    One linear least-squares solve per pairing with ``R ~ I + [omega]x`` (Low 2004),
-    projected back onto SO(3); the symmetric metric uses its own linearisation."""
+    Linearized rotation (Low 2004): one linear least-squares solve per pairing.
+
+    The solve uses ``R ~ I + [omega]x`` and is projected back onto SO(3); the symmetric metric
+    uses its own linearisation.
+    """
 
     closed_form = False
     planar = True
@@ -253,7 +263,7 @@ class GaussNewtonSolver:
 
 
 def closed_form_solve(name: str, p: Points, q: Points, w=None, planar=False) -> Transform:
-    """Convenience: ``T`` with ``q ~ T p`` by closed-form solver ``name``."""
+    """Compute ``T`` with ``q ~ T p`` by closed-form solver ``name`` (a convenience)."""
     solver = SOLVERS.create(name)
     if not solver.closed_form:
         raise ValueError(f'{name} is not a closed-form solver')

@@ -71,7 +71,7 @@ def _data_bytes(msg: Any) -> np.ndarray:
 
 
 def _field_table(msg: Any) -> Dict[str, Tuple[int, str, int]]:
-    """name -> (offset, numpy type code, count), validated against point_step."""
+    """Build the table name -> (offset, numpy type code, count), validated against point_step."""
     point_step = int(msg.point_step)
     if point_step <= 0:
         raise ValueError(f'PointCloud2 point_step is {point_step}; it must be positive')
@@ -250,7 +250,7 @@ def points_to_cloud(points: np.ndarray, header: Any = None, **extra: np.ndarray)
 # --------------------------------------------------------------------------- LaserScan
 def scan_to_points(msg: Any, max_ranges: int = 1_000_000) -> CloudData:
     """
-    LaserScan -> (N, 3) points in the scan plane (z = 0), with per-beam times.
+    Convert a LaserScan to (N, 3) points in the scan plane (z = 0), with per-beam times.
 
     Beams outside ``[range_min, range_max]`` or not finite are dropped (REP 117). Times are
     ``i * time_increment`` seconds after the header stamp.

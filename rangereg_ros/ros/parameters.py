@@ -46,7 +46,7 @@ class Configs:
 
 
 def ros_type(spec: ParamSpec) -> Parameter.Type:
-    """The explicit ROS type of a spec (lists by element type; empty lists included)."""
+    """Return the explicit ROS type of a spec (lists by element type; empty lists included)."""
     if spec.type is bool:
         return Parameter.Type.BOOL
     if spec.type is int:
@@ -68,7 +68,7 @@ def ros_type(spec: ParamSpec) -> Parameter.Type:
 
 
 def ros_value(spec: ParamSpec, value: Any) -> Any:
-    """A Python value in the form rclpy wants for the spec's type."""
+    """Return a Python value in the form rclpy wants for the spec's type."""
     if spec.type in (list, tuple):
         elem = spec.element_type or str
         return [elem(v) for v in value]
@@ -78,7 +78,7 @@ def ros_value(spec: ParamSpec, value: Any) -> Any:
 
 
 def plain_value(value: Any) -> Any:
-    """rclpy parameter value -> plain Python (arrays become lists)."""
+    """Convert an rclpy parameter value to plain Python (arrays become lists)."""
     if isinstance(value, (str, bytes, bool, int, float)) or value is None:
         return value
     try:
@@ -88,7 +88,7 @@ def plain_value(value: Any) -> Any:
 
 
 def descriptor(spec: ParamSpec, read_only: bool = False) -> ParameterDescriptor:
-    """ParameterDescriptor with type, description (choices appended) and range."""
+    """Build a ParameterDescriptor with type, description (choices appended) and range."""
     doc = spec.doc or spec.name
     if spec.choices:
         doc += f' (one of: {", ".join(map(str, spec.choices))})'
@@ -149,6 +149,7 @@ class ParameterSchema:
         Preset name (``config/<name>.yaml``) or YAML path.
     node_specs : sequence of ParamSpec
         The node's own (ROS-only) parameters.
+
     """
 
     def __init__(self, preset: str, node_specs: Sequence[ParamSpec] = ()) -> None:
@@ -199,7 +200,7 @@ class ParameterSchema:
         return {s.name: plain_value(s.default) for s in self.specs}
 
     def build(self, values: Dict[str, Any]) -> Configs:
-        """Validated configurations from flat values; ConfigError names the bad value."""
+        """Build validated configurations from flat values; ConfigError names the bad value."""
         reg_vals = {k: plain_value(v) for k, v in values.items() if k in self._core_names}
         pipe_vals = {k: plain_value(v) for k, v in values.items() if k in self._pipe_names}
         motion_vals = {k: plain_value(v) for k, v in values.items() if k in self._motion_names}
