@@ -8,8 +8,8 @@ from conftest import REPO
 @pytest.mark.linter
 def test_flake8():
     from ament_flake8.main import main_with_errors
-    rc, errors = main_with_errors(argv=[str(REPO / p) for p in ('rangereg_ros', 'test',
-                                                                  'bench', 'setup.py')])
+    paths = ('rangereg_ros', 'test', 'bench', 'setup.py')
+    rc, errors = main_with_errors(argv=[str(REPO / p) for p in paths])
     assert rc == 0, 'flake8 found %d errors:\n%s' % (len(errors), '\n'.join(errors))
 
 
