@@ -7,8 +7,13 @@ a separate process, and records its ``~/pose`` and ``/diagnostics``. It prints t
 scan stamp: transport + decoding + alignment + publishing), the node's resident memory (peak
 and its drift over the run), and the trajectory error against the simulated ground truth.
 
+Then (unless ``--offline-scans 0``) the same pipeline, built from the same parameter file,
+and kiss-icp run offline in this process over the same simulated scans, one after the other
+on each scan, so that their milliseconds per scan are compared under the same machine load
+(the load average is printed: other processes share the cores).
+
     python bench/node_throughput.py [--duration 60] [--rate 10] [--points 120000]
-        [--params-file config/node_default.yaml] [--set key:=value ...]
+        [--params-file config/node_default.yaml] [--set key:=value ...] [--offline-scans 100]
 """
 
 from __future__ import annotations
@@ -77,6 +82,66 @@ def rss_kib(pid: int, key: str = 'VmRSS') -> int:
     return 0
 
 
+def _flat(nested, prefix=''):
+    out = {}
+    for k, v in nested.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f'{prefix}{k}.'))
+        else:
+            out[prefix + k] = v
+    return out
+
+
+def offline(args, street: 'Street', n: int) -> None:
+    """Our pipeline (same parameters as the node) and kiss-icp on the same scans, in turn."""
+    import yaml
+    from rangereg_ros.cli.odometry import node_configs
+    from rangereg_ros.core.config import read_yaml_config
+    from rangereg_ros.core.geometry import invert, transform_error
+    from rangereg_ros.core.odometry import KissIcpCrosscheck, ScanPipeline
+    params = _flat(read_yaml_config(Path(args.params_file)))
+    for kv in args.set:
+        k, v = kv.split(':=', 1)
+        params[k] = yaml.safe_load(v)
+    preset = params.pop('preset', 'default')
+    configs = node_configs(preset, params)
+    p = configs.pipeline
+    ours = ScanPipeline(configs.registration, p)
+    try:
+        kiss = KissIcpCrosscheck(max_range=p.max_range, min_range=p.min_range,
+                                 voxel_size=p.max_range / 100.0)
+    except Exception as err:   # noqa: B902 - the peer is optional
+        print(f'offline: kiss-icp unavailable ({err})')
+        kiss = None
+    t_ours, t_kiss, err_ours, err_kiss = [], [], [], []
+    T0 = street.pose(0.0)
+    for i in range(n):
+        T = street.pose(i / args.rate)
+        pts = street.scan(T, args.points)
+        t = time.perf_counter()
+        res = ours.process(pts, i / args.rate)
+        t_ours.append(time.perf_counter() - t)
+        truth = invert(T0) @ T
+        err_ours.append(transform_error(res.T_odom_sensor, truth)[0])
+        if kiss is not None:
+            t = time.perf_counter()
+            Tk, _, _ = kiss.update(pts, np.eye(4))
+            t_kiss.append(time.perf_counter() - t)
+            err_kiss.append(transform_error(Tk, truth)[0])
+    a = np.array(t_ours[1:]) * 1e3
+    print(f'offline, {n} scans of the same scene ({preset} + {args.params_file}), load average '
+          f'{os.getloadavg()[0]:.2f}:')
+    print(f'  ours      {a.mean():6.1f} ms/scan (p50 {np.percentile(a, 50):.1f}, p95 '
+          f'{np.percentile(a, 95):.1f})  final error {err_ours[-1]:.3f} m, max '
+          f'{max(err_ours):.3f} m')
+    if t_kiss:
+        b = np.array(t_kiss[1:]) * 1e3
+        print(f'  kiss-icp  {b.mean():6.1f} ms/scan (p50 {np.percentile(b, 50):.1f}, p95 '
+              f'{np.percentile(b, 95):.1f})  final error {err_kiss[-1]:.3f} m, max '
+              f'{max(err_kiss):.3f} m  (voxel {p.max_range / 100.0:g} m)')
+        print(f'  ratio ours / kiss-icp: {a.mean() / b.mean():.2f}')
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--duration', type=float, default=60.0)
@@ -84,7 +149,10 @@ def main() -> int:
     ap.add_argument('--points', type=int, default=120000)
     ap.add_argument('--params-file', default=str(REPO / 'config' / 'node_default.yaml'))
     ap.add_argument('--set', action='append', default=[], metavar='KEY:=VALUE')
+    ap.add_argument('--offline-scans', type=int, default=100,
+                    help='scans for the offline comparison with kiss-icp (0 skips it)')
     args = ap.parse_args()
+    load0 = os.getloadavg()
 
     env = dict(os.environ)
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
@@ -115,7 +183,7 @@ def main() -> int:
     rclpy.init(args=[])   # our own argv (--set k:=v) is not ROS arguments
     node = rclpy.create_node('throughput_publisher', start_parameter_services=False)
     pub = node.create_publisher(PointCloud2, '/bench/points', qos_profile_sensor_data)
-    latencies, poses, diag = [], {}, {}
+    latencies, poses, diag, proc_ms = [], {}, {}, []
 
     def on_pose(msg: PoseStamped) -> None:
         stamp = conversions.stamp_to_sec(msg.header.stamp)
@@ -125,7 +193,11 @@ def main() -> int:
     def on_diag(msg: DiagnosticArray) -> None:
         for st in msg.status:
             if 'scan alignment' in st.name:
-                diag.update({kv.key: kv.value for kv in st.values})
+                values = {kv.key: kv.value for kv in st.values}
+                if 'processing_time_ms' in values and values.get('processed') != \
+                        diag.get('processed'):
+                    proc_ms.append(float(values['processing_time_ms']))
+                diag.update(values)
 
     node.create_subscription(PoseStamped, '/bench/scan_aligner/pose', on_pose, 50)
     node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 50)
@@ -200,10 +272,14 @@ def main() -> int:
     if lat.size:
         print(f'end-to-end latency ms: p50 {np.percentile(lat, 50):.1f}  '
               f'p95 {np.percentile(lat, 95):.1f}  max {lat.max():.1f}')
-    if 'processing_time_ms' in diag:
-        print(f'node processing time of the last scan: {float(diag["processing_time_ms"]):.1f}'
-              f' ms (register {float(diag["register_time_ms"]):.1f} ms), map points '
+    if proc_ms:
+        pm = np.array(proc_ms)
+        print(f'node processing time per scan (decode + align + map + publish; {len(pm)} '
+              f'diagnostics samples): p50 {np.percentile(pm, 50):.1f} ms  p95 '
+              f'{np.percentile(pm, 95):.1f} ms  max {pm.max():.1f} ms; map points '
               f'{diag.get("map_points")}')
+    print(f'load average (1 min) at start {load0[0]:.2f}, at end {os.getloadavg()[0]:.2f} '
+          f'({os.cpu_count()} cores)')
     if mem:
         m = np.array(mem, dtype=float)
         first = m[m[:, 0] <= m[-1, 0] * 0.25, 1].mean() / 1024
@@ -219,6 +295,9 @@ def main() -> int:
         dist = np.linalg.norm(truth[common[-1]][:3, 3] - T0[:3, 3])
         print(f'trajectory: {len(common)} poses over {dist:.1f} m, final error '
               f'{errs[-1]:.3f} m, max {max(errs):.3f} m')
+    sys.stdout.flush()
+    if args.offline_scans > 0:
+        offline(args, Street(), args.offline_scans)
     return 0
 
 

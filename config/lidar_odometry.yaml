@@ -1,9 +1,11 @@
 # LiDAR odometry against the node's local map (reference: local_map): single-level GICP.
 # The map is already voxelised and keeps per-point covariances, so only the scan is sampled
 # (apply_to: source) and the target's features are used as the map gives them. The constant-
-# velocity prior starts each scan close, so one level at the map's voxel edge suffices and the
-# gate is 2 voxel edges (KISS-ICP, Vizzo et al. 2023, Sec. III-B, gates at 3 sigma of the
-# prior's error instead). See bench/odometry.py and bench/node_throughput.py for the figures.
+# velocity prior starts each scan close, so one level at the map's voxel edge suffices, with a
+# gate of one voxel edge (KISS-ICP, Vizzo et al. 2023, Sec. III-B, gates at 3 sigma of the
+# prior's error instead) and a 0.5 mm step tolerance. Measured against 1.5 and 2 edges, 1.5x
+# coarser source voxels and 1 mm / 0.1 mm tolerances on the simulated street/indoor sequences and
+# bench/node_throughput.py's scene: see bench/odometry.py and bench/node_throughput.py.
 /**:
   ros__parameters:
     sampling:
@@ -16,7 +18,7 @@
     rejection:
       methods: [max_distance]
       max_distance:
-        factor: 2.0
+        factor: 1.0
     metric: plane_to_plane
     solver: gauss_newton
     features:
@@ -24,7 +26,7 @@
       covariance_epsilon: 1.0e-3
     convergence:
       max_iterations: 30
-      translation_tol: 1.0e-4
+      translation_tol: 5.0e-4
       rotation_tol: 1.0e-4
     schedule:
       scales: [1.0]

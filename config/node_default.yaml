@@ -1,11 +1,13 @@
-# scan_aligner for 3-D LiDAR odometry (scan to local map), on top of the `default` preset.
+# scan_aligner for 3-D LiDAR odometry (scan to local map), on top of the `lidar_odometry` preset
+# (single-level GICP against the incremental map, which keeps per-point covariances; measured
+# faster than `default` at the same or lower drift: bench/odometry.py, bench/node_throughput.py).
 # Use:  scan_aligner --ros-args --params-file config/node_default.yaml
 # (`/**:` keys apply to any node name, also after `-r __node:=...`.)
 # For large clouds across processes also select the shipped Fast DDS profile:
 #   export FASTRTPS_DEFAULT_PROFILES_FILE=<prefix>/share/rangereg_ros/config/fastdds_large_clouds.xml
 /**:
   ros__parameters:
-    preset: default
+    preset: lidar_odometry
     input: points
     odom_frame: odom
     qos:
@@ -21,6 +23,7 @@
       points_per_voxel: 20
       max_points: 300000
       max_range: 100.0
+      rebuild_fraction: 0.1
     path:
       max_length: 5000
     save_map:

@@ -80,7 +80,8 @@ def test_lidar_preset_tracks_a_simulated_sequence(indoor):
         res = pipe.process(sc.points, sc.stamp)
         dt, dr = transform_error(res.T_odom_sensor, poses[sc.index])
         assert dt < 0.03 and np.degrees(dr) < 0.5, (sc.index, dt, np.degrees(dr))
-        assert pipe.map.num_pending == 0
+        # points wait for their features until the target is next rebuilt
+        assert pipe.map.num_pending <= pipe._map_changes
         if not res.first:
             # the scan was thinned once, and its registered rows index the filtered scan
             assert res.source_rows is not None and len(res.source_rows) < res.num_valid

@@ -1,4 +1,5 @@
-"""The per-scan odometry pipeline shared by the ``scan_aligner`` node and ``rangereg odometry``.
+"""
+The per-scan odometry pipeline shared by the ``scan_aligner`` node and ``rangereg odometry``.
 
 One :class:`ScanPipeline` holds everything the node does with a scan, so that the offline tool
 runs the same code path with the same parameters:
@@ -53,7 +54,7 @@ class LocalMapConfig:
     insert_fraction: float = field(default=0.5, metadata={
         'doc': 'a scan is thinned to one point per (fraction x voxel_size) cell before insertion',
         'range': (0.01, 1.0)})
-    rebuild_fraction: float = field(default=0.0, metadata={
+    rebuild_fraction: float = field(default=0.1, metadata={
         'doc': 'the registration target (k-d tree, features) is rebuilt from the map when the '
                'points added or removed since the last rebuild exceed this fraction of it; '
                '0 rebuilds after every scan', 'range': (0.0, 1.0)})
@@ -184,7 +185,7 @@ def _replace(cls: type, obj: Any, values: Dict[str, Any], prefix: str) -> Any:
 
 # --------------------------------------------------------------------------- SE(3) helpers
 def se3_log(T: Transform) -> np.ndarray:
-    """Twist ``(omega, v)`` (rotation first) with ``se3_exp(se3_log(T)) == T``."""
+    """Return the twist ``(omega, v)`` (rotation first) of T; se3_exp inverts it."""
     w = so3_log(T[:3, :3])
     theta = float(np.linalg.norm(w))
     K = skew(w)
@@ -216,7 +217,8 @@ def pose_from_xyzrpy(values: Sequence[float]) -> Transform:
 
 def deskew_points(points: np.ndarray, times: np.ndarray, delta: Transform,
                   dt: float) -> np.ndarray:
-    """Express points measured at ``stamp + times`` in the sensor frame at ``stamp``.
+    """
+    Express points measured at ``stamp + times`` in the sensor frame at ``stamp``.
 
     Under constant velocity the sensor moves by ``delta`` (T_previous_current) per ``dt``
     seconds, so ``T_stamp_tau = exp((tau / dt) xi)`` with ``xi = log(delta)`` (the
@@ -248,7 +250,8 @@ def deskew_points(points: np.ndarray, times: np.ndarray, delta: Transform,
 def guess_from_increment(T_odom_sensor_last: Transform, T_w_base_last: Transform,
                          T_w_base_now: Transform,
                          T_base_sensor: Optional[Transform] = None) -> Transform:
-    """Initial guess from an external odometry increment (e.g. wheel odometry).
+    """
+    Predict the pose from an external odometry increment (e.g. wheel odometry).
 
     The base moved by ``inc = T_w_base_last^-1 T_w_base_now``; the sensor, rigidly mounted at
     ``T_base_sensor``, moved by ``T_base_sensor^-1 inc T_base_sensor``.
@@ -273,7 +276,7 @@ def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
 
 
 def first_per_voxel(points: np.ndarray, voxel_size: float) -> np.ndarray:
-    """Indices (sorted) of one point in each voxel."""
+    """Return the indices (sorted) of one point in each voxel."""
     if points.shape[0] == 0:
         return np.zeros(0, dtype=np.intp)
     keys = voxel_keys(points, voxel_size)
@@ -297,7 +300,8 @@ _F_NORMAL, _F_CURV, _F_EVALS, _F_COV, _F_WIDTH = slice(0, 3), 3, slice(4, 7), sl
 
 
 class VoxelMap:
-    """Bounded voxel map of aligned scans (KISS-ICP, Vizzo et al. 2023, Sec. III-C).
+    """
+    Bounded voxel map of aligned scans (KISS-ICP, Vizzo et al. 2023, Sec. III-C).
 
     Each voxel keeps its first ``points_per_voxel`` points (points already in the map win,
     so the map is not overwritten by every new scan); points farther than ``max_range``
@@ -337,7 +341,8 @@ class VoxelMap:
 
     def update(self, points_odom: np.ndarray, origin: np.ndarray,
                thinned: bool = False) -> Tuple[int, int]:
-        """Insert aligned points (odom frame) seen from ``origin`` and apply the bounds.
+        """
+        Insert aligned points (odom frame) seen from ``origin`` and apply the bounds.
 
         ``thinned``: the points are already one per (insert_fraction x voxel_size) cell.
         Returns (points added, points removed).
@@ -381,7 +386,8 @@ class VoxelMap:
         return int(np.count_nonzero(self._pending)) if self.keep_features else 0
 
     def features(self) -> Any:
-        """The per-point features as a core ``LocalFeatures`` viewing the map's arrays.
+        """
+        Return the per-point features as a core ``LocalFeatures`` viewing the map's arrays.
 
         Rows of points that entered since the last :meth:`compute_pending_features` are
         zero until that call fills them in place.
@@ -395,7 +401,8 @@ class VoxelMap:
 
     def compute_pending_features(self, tree: Any, k: int, viewpoint: np.ndarray,
                                  workers: int = 1) -> int:
-        """PCA features of the pending points from their ``k`` nearest map points.
+        """
+        PCA features of the pending points from their ``k`` nearest map points.
 
         ``tree`` is a k-d tree over exactly :attr:`points` (e.g. the one the registration
         target built); normals are oriented towards ``viewpoint`` (the sensor position);
@@ -466,7 +473,8 @@ class ScanResult:
 
 
 class ScanPipeline:
-    """Track a range sensor's pose scan by scan (the ``scan_aligner`` node's logic).
+    """
+    Track a range sensor's pose scan by scan (the ``scan_aligner`` node's logic).
 
     Parameters
     ----------
@@ -478,6 +486,7 @@ class ScanPipeline:
     model : optional
         A preloaded model for ``reference: model`` (otherwise ``config.model_path`` is read
         with :func:`rangereg_ros.core.io.read_model`).
+
     """
 
     def __init__(self, registration: Optional[RegistrationConfig] = None,
@@ -535,7 +544,8 @@ class ScanPipeline:
         return self._prepare_map_target_now(origin)
 
     def _prepare_map_target_now(self, origin: np.ndarray) -> Any:
-        """The registration target for the local map.
+        """
+        Build the registration target for the local map.
 
         Incremental mode hands the map's kept features and its voxel edge to the core
         (which uses them as given: the target is not sampled) and features only the points
@@ -584,7 +594,8 @@ class ScanPipeline:
     # ------------------------------------------------------------------ per scan
     def preprocess(self, points: np.ndarray, times: Optional[np.ndarray] = None
                    ) -> Tuple[np.ndarray, Optional[np.ndarray]]:
-        """Finite and range filter, degeneracy check; (points (N, 3), times or None).
+        """
+        Finite and range filter, degeneracy check; (points (N, 3), times or None).
 
         Raises ValueError naming the problem when the scan is unusable.
         """
@@ -629,7 +640,7 @@ class ScanPipeline:
         return pts, t
 
     def predict(self, stamp_s: float) -> Transform:
-        """Initial guess for a scan at ``stamp_s`` from the motion prior."""
+        """Predict the pose of a scan at ``stamp_s`` from the motion prior."""
         if self.pose is None:
             return self.T_initial.copy()
         if self.config.motion_prior == 'none' or self.delta_dt <= 0.0:
@@ -640,7 +651,8 @@ class ScanPipeline:
 
     def process(self, points: np.ndarray, stamp_s: float, times: Optional[np.ndarray] = None,
                 guess_T_odom_sensor: Optional[Transform] = None) -> ScanResult:
-        """Align one scan and update the state; the state is untouched when this raises.
+        """
+        Align one scan and update the state; the state is untouched when this raises.
 
         Parameters
         ----------
@@ -659,6 +671,7 @@ class ScanPipeline:
             Unusable scan (empty, too few valid points, degenerate, stamp not increasing).
         RegistrationError
             The core could not align the scan.
+
         """
         t0 = time.perf_counter()
         stamp_s = float(stamp_s)
@@ -732,7 +745,7 @@ class ScanPipeline:
                     'total': t3 - t0})
 
     def map_points(self) -> np.ndarray:
-        """The current reference as (M, 3) points in the odom (or model) frame."""
+        """Return the current reference as (M, 3) points in the odom (or model) frame."""
         if self.config.reference == 'local_map':
             return self.map.points.copy()
         if self.config.reference == 'previous':
@@ -788,7 +801,8 @@ def write_ply_points(path: str, points: np.ndarray) -> None:
 
 # --------------------------------------------------------------------------- cross-check
 class KissIcpCrosscheck:
-    """kiss-icp (Vizzo et al. 2023) run on the same scans, expressed in our odom frame.
+    """
+    kiss-icp (Vizzo et al. 2023) run on the same scans, expressed in our odom frame.
 
     kiss-icp is an optional dependency (a peer, imported here only). Its poses start at the
     identity at its first scan; they are mapped into our odom frame with our first pose.
