@@ -137,3 +137,22 @@ def test_degeneracy_flags_a_corridor():
         e = np.eye(6)[axis]
         assert np.linalg.norm(weak @ e) > 0.99, (axis, weak)
     assert np.linalg.norm(weak @ np.eye(6)[4]) < 0.1  # ty (across the corridor) is strong
+
+
+def test_init_is_projected_onto_so3_and_results_stay_rigid(scans):
+    """A tracker composes poses; rounding drift in the init must not grow (it did: x1.5
+    per scan through invert(), until the pose was 13 % non-orthonormal after 26 scans)."""
+    source, target = scans
+    init = np.eye(4)
+    init[:3, :3] *= 1.0 + 1e-4                     # slightly off SO(3), as drift leaves it
+    res = Registration(default_config()).register(source, target, init)
+    R = res.T_target_source[:3, :3]
+    assert np.abs(R.T @ R - np.eye(3)).max() < 1e-12
+    assert_transform_close(res.T_target_source, T_GT, 0.01, 0.2)
+
+
+def test_init_that_is_not_rigid_is_refused(scans):
+    source, target = scans
+    init = np.diag([2.0, 1.0, 1.0, 1.0])
+    with pytest.raises(ValueError, match='init_T_target_source` is not a rigid transform'):
+        Registration(default_config()).register(source, target, init)

@@ -44,6 +44,28 @@ def invert(T: Transform) -> Transform:
     return make_transform(R.T, -R.T @ T[:3, 3])
 
 
+def orthonormalize(T: Transform, tol: float = 1e-2, name: str = 'T') -> Transform:
+    """
+    Return ``T`` with its rotation replaced by the nearest rotation matrix (SVD).
+
+    Products of rigid transforms drift from SO(3) by rounding; left alone, ``invert``
+    (which uses ``R^T``) doubles the drift at every composition and a tracker's pose
+    degenerates within tens of scans. Raises ValueError when ``T`` is not close to a
+    rigid transform at all (``max |R^T R - I| > tol``).
+    """
+    R = T[:3, :3]
+    err = float(np.abs(R.T @ R - np.eye(3)).max())
+    if err > tol or T.shape != (4, 4) or np.any(T[3] != (0.0, 0.0, 0.0, 1.0)):
+        raise ValueError(f'`{name}` is not a rigid transform (max |R^T R - I| = {err:.3g}, '
+                         f'last row {T[3].tolist()})')
+    if err == 0.0:
+        return T
+    U, _, Vt = np.linalg.svd(R)
+    out = T.copy()
+    out[:3, :3] = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    return out
+
+
 def skew(v: FloatArray) -> FloatArray:
     """Build cross-product matrices: (..., 3) -> (..., 3, 3), ``[a]x @ b == a x b``."""
     v = np.asarray(v, dtype=float)

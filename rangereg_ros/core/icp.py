@@ -17,8 +17,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .config import load_config, RegistrationConfig
-from .geometry import (estimate_features, LocalFeatures, project_planar, regularized_covariances,
-                       rotate_vectors, rotation_angle, transform_points, voxel_size_for_count)
+from .geometry import (estimate_features, LocalFeatures, orthonormalize, project_planar,
+                       regularized_covariances, rotate_vectors, rotation_angle,
+                       transform_points, voxel_size_for_count)
 from .matching import PreparedTarget
 from .metrics import METRICS, PLANAR_IDX
 from .rejection import RejectionContext
@@ -227,6 +228,7 @@ class Registration:
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise ValueError(f'Expected `init_T_target_source` to be a finite 4x4 matrix, '
                              f'got shape {T.shape}')
+        T = orthonormalize(T, name='init_T_target_source')
         if self.planar:
             T = project_planar(T)
         targets = self.prepare_target(target)
@@ -273,6 +275,7 @@ class Registration:
                     break
             last = (pts, nrm, cov, curv, rows, tgt, gate, scale)
         pts, nrm, cov, curv, rows, tgt, gate, scale = last
+        T = orthonormalize(T)
         corr, w = self._pairs(T, pts, nrm, cov, curv, tgt, gate, scale, targets.resolution)
         if len(corr) < self.metric.min_pairs:
             raise RegistrationError(f'only {len(corr)} correspondences at the solution')
