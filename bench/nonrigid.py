@@ -4,10 +4,13 @@ Cases (Laskov & Kambhamettu, PAMI 2003, sec. 6 style experiments):
   (a) paper bending: a 2 m x 1 m sheet rolled isometrically by five total bend angles;
   (b) face: the face scan ``face-x.txt`` deformed by a synthetic smile and an opening mouth,
       five magnitudes each;
-  (c) real nonrigid pairs ``face-x/face-y`` and ``bunny-x/bunny-y`` (row i <-> row i).
+  (c) real nonrigid pairs ``face-x/face-y`` and ``bunny-x/bunny-y`` (row i <-> row i),
+      rigidly pre-aligned by the core ICP once, the same input for every method.
 In every case the before- and after-surfaces are sampled independently (disjoint random
 subsets or independent samples); the error of a before point is ``|x + v(x) - gt(x)|``.
-All methods run in this process on the same data with one BLAS thread each.
+All methods run in this process on the same data with one BLAS thread each. ``none`` is
+the error of no motion at all (the before points themselves), a reference floor-or-ceiling:
+on the face cases most of the surface does not move.
 
 Run:  /work/benchvenv/bin/python bench/nonrigid.py [--quick] [--points N] [--png FILE]
 """
@@ -32,6 +35,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 DATA = REPO.parent / 'shared' / 'data' / 'cpd_nonrigid_probreg'
 
+from rangereg_ros.core.icp import register  # noqa: E402
 from rangereg_ros.core.nonrigid import NonrigidMotion  # noqa: E402
 
 
@@ -102,8 +106,12 @@ def run_cpd(before, after):
     return ty * s + mu
 
 
+def run_none(before, after):
+    return before.copy()
+
+
 METHODS = [('full', run_ours('full')), ('small_def', run_ours('small_deformation')),
-           ('pycpd', run_cpd)]
+           ('pycpd', run_cpd), ('none', run_none)]
 
 
 def measure(fn, before, after, gt):
@@ -140,7 +148,12 @@ def cases(args):
         perm = rng.permutation(x.shape[0])
         m = min(n, x.shape[0] // 2)
         ib, ia = perm[:m], perm[m:2 * m]
-        yield 'real', f'{name} x->y', x[ib], y[ia], y[ib]
+        b, a = x[ib], y[ia]
+        t0 = time.perf_counter()
+        T = register(b, a).T_target_source
+        print(f'# {name}: rigid pre-alignment by the core ICP {time.perf_counter() - t0:.2f} s',
+              flush=True)
+        yield 'real', f'{name} x->y', b @ T[:3, :3].T + T[:3, 3], a, y[ib]
 
 
 def main(argv=None):
@@ -149,7 +162,7 @@ def main(argv=None):
     ap.add_argument('--quick', action='store_true', help='two magnitudes per case')
     ap.add_argument('--seed', type=int, default=0)
     ap.add_argument('--png', default=str(REPO / 'bench' / 'nonrigid_error_curves.png'))
-    ap.add_argument('--methods', default='full,small_def,pycpd')
+    ap.add_argument('--methods', default='full,small_def,pycpd,none')
     args = ap.parse_args(argv)
     use = [m for m in METHODS if m[0] in args.methods.split(',')]
     rows = []

@@ -117,7 +117,8 @@ def test_core_nonrigid_homothetic_dilation_from_curvature():
 
     before, after = sphere(1500), 1.2 * sphere(1500)
     r = analyze_motion(before, after, {'max_centres': 60, 'iterations': 25,
-                                       'dilation_weight': 1.0, 'curvature_threshold': 0.3})
+                                       'dilation_weight': 1.0, 'dilation_target': 'curvature',
+                                       'curvature_threshold': 0.3})
     assert abs(np.median(r.dilation) - 1.44) < 0.05
     assert abs(np.median(np.linalg.norm(r.moved, axis=1)) - 1.2) < 0.01
 

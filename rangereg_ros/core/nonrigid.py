@@ -55,7 +55,7 @@ from .surface import principal_frames
 from .types import ConfigError, FloatArray, IntArray, Points, RegistrationError
 
 _METHODS = ('full', 'small_deformation')
-_DILATION_TARGETS = ('curvature', 'isometric')
+_DILATION_TARGETS = ('isometric', 'curvature')
 _CHUNK = 4096
 
 
@@ -73,6 +73,9 @@ class MotionConfig:
     sigma_factor: float = field(default=1.5, metadata={
         'doc': 'automatic sigma as a multiple of the mean nearest-centre spacing',
         'range': (0.1, 20.0)})
+    scales: int = field(default=3, metadata={
+        'doc': 'coarse-to-fine levels: each coarser level has 1/4 of the centres and about '
+               'twice the RBF width, and is fitted first', 'range': (1, 6)})
     max_centres: int = field(default=150, metadata={
         'doc': 'RBF centres (farthest-point subset of the before-surface)',
         'range': (4, 5000)})
@@ -94,18 +97,25 @@ class MotionConfig:
     point_weight: float = field(default=1.0, metadata={
         'doc': 'weight of point-to-point closeness of corresponding points',
         'range': (0.0, None)})
+    point_weight_final: float = field(default=0.1, metadata={
+        'doc': 'point-to-point weight at the finest level (geometric decay from '
+               'point_weight over the levels): near convergence the tangential offset to '
+               'the nearest samples is sampling noise, not motion', 'range': (0.0, None)})
     plane_weight: float = field(default=1.0, metadata={
         'doc': 'weight of point-to-plane closeness (after-surface normal)',
         'range': (0.0, None)})
     normal_weight: float = field(default=0.05, metadata={
         'doc': 'weight of the normal relationship n_after . (r + J r) = 0',
         'range': (0.0, None)})
-    dilation_weight: float = field(default=0.0, metadata={
-        'doc': 'weight of the modulus-of-dilation relationship (0: off; curvature-derived '
-               'stretch is too noisy on real scans)', 'range': (0.0, None)})
-    dilation_target: str = field(default='curvature', metadata={
-        'doc': 'observed dilation: curvature (K/K\' where both are reliable, no term '
-               'elsewhere) or isometric (1 everywhere, e.g. bending)',
+    dilation_weight: float = field(default=1.0, metadata={
+        'doc': 'weight of the modulus-of-dilation relationship (0: off)',
+        'range': (0.0, None)})
+    dilation_target: str = field(default='isometric', metadata={
+        'doc': 'observed dilation: isometric (1 everywhere: a prior for surfaces that bend '
+               'without stretching, as paper, skin over short times; the point terms still '
+               'win where the data demand a stretch; not used with given correspondences, '
+               'which fix the stretch themselves) or curvature (K/K\' where both are '
+               'reliable, no term elsewhere; noisy on real scans)',
         'choices': _DILATION_TARGETS})
     curvature_threshold: float = field(default=0.5, metadata={
         'doc': '|K| (in units of 1/size^2) above which curvature gives the dilation',
@@ -115,6 +125,12 @@ class MotionConfig:
     outlier_factor: float = field(default=3.0, metadata={
         'doc': 'reject pairs farther than this multiple of the median pair distance',
         'range': (1.0, None)})
+    soft_neighbors: int = field(default=8, metadata={
+        'doc': 'matched point = Gaussian-weighted mean of this many nearest points (1: the '
+               'nearest only)', 'range': (1, 64)})
+    soft_width: float = field(default=1.0, metadata={
+        'doc': 'least width of the soft matching, in sample spacings of the matched surface',
+        'range': (0.0, 10.0)})
     k_neighbors: int = field(default=20, metadata={
         'doc': 'neighbours of the local quadric fits (principal frames)', 'range': (6, 200)})
     affine: bool = field(default=False, metadata={
@@ -345,31 +361,35 @@ class NonrigidMotion:
                               f'{type(cfg).__name__}')
         return cfg.with_overrides(self.overrides) if self.overrides else cfg
 
-    def _basis(self, xn: FloatArray, dirs: Tuple[FloatArray, ...] = ()
-               ) -> Tuple[FloatArray, List[FloatArray]]:
+    @staticmethod
+    def _basis(xn: FloatArray, cn: FloatArray, sn: float, affine: bool,
+               dirs: Tuple[FloatArray, ...] = ()) -> Tuple[FloatArray, List[FloatArray]]:
         """Basis values (n, K) at normalised points and their derivatives along ``dirs``."""
-        diff = xn[:, None, :] - self._cn[None, :, :]
-        phi = np.exp(-np.einsum('nmi,nmi->nm', diff, diff) * (0.5 / self._sn ** 2))
+        diff = xn[:, None, :] - cn[None, :, :]
+        phi = np.exp(-np.einsum('nmi,nmi->nm', diff, diff) * (0.5 / sn ** 2))
         n = xn.shape[0]
-        if self._affine:
-            b = np.hstack([phi, xn, np.ones((n, 1))])
-        else:
-            b = phi
+        b = np.hstack([phi, xn, np.ones((n, 1))]) if affine else phi
         ders = []
         for r in dirs:
-            g = phi * (-np.einsum('nmi,ni->nm', diff, r) / self._sn ** 2)
-            if self._affine:
+            g = phi * (-np.einsum('nmi,ni->nm', diff, r) / sn ** 2)
+            if affine:
                 g = np.hstack([g, r, np.zeros((n, 1))])
             ders.append(g)
         return b, ders
 
-    def _field_n(self, xn: FloatArray) -> FloatArray:
-        """Normalised displacement at normalised points, chunked."""
-        out = np.empty_like(xn)
+    def _field_n(self, xn: FloatArray, dirs: Tuple[FloatArray, ...] = ()
+                 ) -> Tuple[FloatArray, List[FloatArray]]:
+        """Normalised displacement (and its derivatives along ``dirs``), summed over levels."""
+        out = np.zeros_like(xn)
+        ders = [np.zeros_like(xn) for _ in dirs]
         for s in range(0, xn.shape[0], _CHUNK):
-            b, _ = self._basis(xn[s:s + _CHUNK])
-            out[s:s + _CHUNK] = b @ self._theta
-        return out
+            sl = slice(s, s + _CHUNK)
+            for cn, sn, affine, theta in self._levels:
+                b, g = self._basis(xn[sl], cn, sn, affine, tuple(r[sl] for r in dirs))
+                out[sl] += b @ theta
+                for d, gi in zip(ders, g):
+                    d[sl] += gi @ theta
+        return out, ders
 
     # ---------------------------------------------------------------- fitting
     def fit(self, before, after, correspondences=None) -> 'NonrigidMotion':
@@ -423,19 +443,8 @@ class NonrigidMotion:
                 a_gauss[need] = fr.gaussian_curvature
             return a_normals[idx], a_gauss[idx]
 
-        centres_idx = _farthest_points(bn, cfg.max_centres, rng)
-        self._cn = bn[centres_idx]
-        if cfg.sigma > 0:
-            self._sn = cfg.sigma / scale
-        else:
-            d, _ = cKDTree(self._cn).query(self._cn, k=2)
-            self._sn = cfg.sigma_factor * float(np.mean(d[:, 1]))
-        self._affine = cfg.affine
-        M = self._cn.shape[0]
-        K = M + (4 if cfg.affine else 0)
-        self._theta = np.zeros((K, 3))
-        diffc = self._cn[:, None, :] - self._cn[None, :, :]
-        Gcc = np.exp(-np.sum(diffc ** 2, axis=2) * (0.5 / self._sn ** 2))
+        order = _farthest_points(bn, cfg.max_centres, rng)
+        levels = _level_plan(bn[order], cfg, scale)
 
         # Fixed quantities at the before fit points (or at the given pairs).
         pairs_fit = None
@@ -444,154 +453,150 @@ class NonrigidMotion:
             fit_b = pairs_fit[:, 0]
         fb = principal_frames(bn, cfg.k_neighbors, query=fit_b, tree=b_tree)
         pb = bn[fit_b]
-        Bb, (G1, G2) = self._basis(pb, (fb.r1, fb.r2))
         kb = fb.k1 * fb.k2
+        # Surface area per sample (squared distance to the k-th neighbour), of the after
+        # surface and of the before fit points.
+        kk = min(max(cfg.soft_neighbors, 2), 64)
+        da = a_tree.query(an, k=kk + 1)[0]
+        db = cKDTree(pb).query(pb, k=min(kk + 1, pb.shape[0]))[0]
+        a_area, b_area = da[:, -1] ** 2, db[:, -1] ** 2
+        a_floor = cfg.soft_width ** 2 * float(np.mean(da[:, 1] ** 2))
+        b_floor = cfg.soft_width ** 2 * float(np.mean(db[:, 1] ** 2))
+        # Motion of the levels fitted so far (displacement and its derivatives along r1, r2).
+        fixed = [np.zeros_like(pb), np.zeros_like(pb), np.zeros_like(pb)]
 
         history = []
         converged = False
-        prev = pb.copy()
+        self._levels = []
         n_iter = cfg.iterations if pairs is None else min(cfg.iterations, 10)
-        it = 0
-        for it in range(n_iter):
-            lam = _annealed(cfg, it)
-            moved = pb + Bb @ self._theta
-            # -- correspondences
-            if pairs is None:
-                d, qi = a_tree.query(moved)
-            else:
-                qi = pairs_fit[:, 1]
-                d = np.linalg.norm(moved - an[qi], axis=1)
-            keep = d <= cfg.outlier_factor * max(float(np.median(d)), 1e-12) + 1e-12
-            if pairs is not None:
-                keep[:] = True
-            if keep.sum() < 4:
-                raise RegistrationError(f'only {int(keep.sum())} correspondences left; '
-                                        'the surfaces do not overlap')
-            q = an[qi]
-            n_after, k_after = after_frames(qi)
-            H = np.zeros((3 * K, 3 * K))
-            rhs = np.zeros(3 * K)
-            wk = keep / keep.sum()
-            # Closeness of corresponding points (forward).
-            _add_point_to_point(H, rhs, Bb, q - pb, cfg.point_weight * wk)
-            _add_kron(H, rhs, [(Bb, n_after)], np.einsum('ni,ni->n', n_after, q - pb),
-                      cfg.plane_weight * wk)
-            # Normal relationship.
-            if cfg.normal_weight > 0:
-                self._add_normal_terms(H, rhs, cfg, G1, G2, fb, n_after, wk)
-            # Modulus of dilation vs divergence.
-            if cfg.dilation_weight > 0:
-                delta_obs = np.ones(pb.shape[0])
-                wd = wk
-                if cfg.dilation_target == 'curvature':
-                    # Homothetic relation K' = K / delta where both curvatures are reliable;
-                    # elsewhere the curvature says nothing about the stretch (no term).
-                    ok = ((np.abs(kb) > cfg.curvature_threshold)
-                          & (np.abs(k_after) > cfg.curvature_threshold)
-                          & (np.sign(kb) == np.sign(k_after)))
-                    delta_obs[ok] = np.clip(kb[ok] / k_after[ok], 0.5, 2.0)
-                    wd = wk * ok
-                if wd.any():
-                    self._add_dilation_terms(H, rhs, cfg, G1, G2, fb, delta_obs, wd)
-            # Closeness (reverse): after points to the moved before fit points.
-            if cfg.symmetric and pairs is None:
-                m_tree = cKDTree(moved)
-                qa = an[fit_a]
-                dr, bi = m_tree.query(qa)
-                keep_r = dr <= cfg.outlier_factor * max(float(np.median(dr)), 1e-12) + 1e-12
-                wr = keep_r / max(keep_r.sum(), 1)
-                n_a, _ = after_frames(fit_a)
-                Br = Bb[bi]
-                _add_point_to_point(H, rhs, Br, qa - pb[bi], cfg.point_weight * wr)
-                _add_kron(H, rhs, [(Br, n_a)], np.einsum('ni,ni->n', n_a, qa - pb[bi]),
-                          cfg.plane_weight * wr)
-            # Smoothness (RKHS norm of the RBF weights) and a tiny ridge on everything.
-            H4 = H.reshape(K, 3, K, 3)
-            for a in range(3):
-                H4[:M, a, :M, a] += lam * Gcc
-            H[np.diag_indices_from(H)] += 1e-9 * (1.0 + np.abs(np.diag(H)).max())
-            try:
-                sol = linalg.solve(H, rhs, assume_a='pos')
-            except (linalg.LinAlgError, ValueError):
-                sol = linalg.lstsq(H, rhs)[0]
-            self._theta = sol.reshape(K, 3)
-            moved_new = pb + Bb @ self._theta
-            step = float(np.max(np.linalg.norm(moved_new - prev, axis=1)))
-            prev = moved_new
-            rms = float(np.sqrt(np.mean(d[keep] ** 2)))
-            info = {'iteration': it + 1, 'iterations': n_iter, 'rms': rms * scale,
-                    'smoothness': lam, 'moved': step * scale, 'inliers': int(keep.sum()),
-                    'elapsed_s': time.perf_counter() - t0}
-            history.append(info)
-            if self.callback is not None:
-                self.callback(dict(info))
-            if it >= cfg.anneal_iterations and step < cfg.tolerance:
-                converged = True
-                break
-        self.n_iter_ = it + 1
+        per_level = max(1, -(-n_iter // len(levels)))
+        anneal = -(-cfg.anneal_iterations // len(levels))
+        total = 0
+        for li, (m, sn) in enumerate(levels):
+            cn = bn[order[:m]]
+            affine = cfg.affine and li == 0
+            K = m + (4 if affine else 0)
+            theta = np.zeros((K, 3))
+            Bb, (G1, G2) = self._basis(pb, cn, sn, affine, (fb.r1, fb.r2))
+            Gcc = np.exp(-np.sum((cn[:, None, :] - cn[None, :, :]) ** 2, axis=2)
+                         * (0.5 / sn ** 2))
+            prev = pb + fixed[0]
+            level_converged = False
+            # Point-to-point decays over the levels only for found correspondences: given
+            # pairs carry real tangential information.
+            frac = li / (len(levels) - 1) if len(levels) > 1 and pairs is None else 0.0
+            w_pt = cfg.point_weight * (cfg.point_weight_final / max(cfg.point_weight, 1e-12)
+                                       ) ** frac if cfg.point_weight > 0 else 0.0
+            for it in range(per_level):
+                lam = _annealed(cfg, it, anneal)
+                moved = pb + fixed[0] + Bb @ theta
+                # -- correspondences
+                if pairs is None:
+                    d, qi = a_tree.query(moved)
+                else:
+                    qi = pairs_fit[:, 1]
+                    d = np.linalg.norm(moved - an[qi], axis=1)
+                keep = d <= cfg.outlier_factor * max(float(np.median(d)), 1e-12) + 1e-12
+                if pairs is not None:
+                    keep[:] = True
+                if keep.sum() < 4:
+                    raise RegistrationError(f'only {int(keep.sum())} correspondences left; '
+                                            'the surfaces do not overlap')
+                n_after, k_after = after_frames(qi)
+                q = an[qi] if pairs is not None else _soft_target(
+                    a_tree, an, moved, d, cfg.soft_neighbors, a_area, a_floor)
+                H = np.zeros((3 * K, 3 * K))
+                rhs = np.zeros(3 * K)
+                wk = keep / keep.sum()
+                base = pb + fixed[0]
+                # Closeness of corresponding points (forward).
+                _add_point_to_point(H, rhs, Bb, q - base, w_pt * wk)
+                _add_kron(H, rhs, [(Bb, n_after)], np.einsum('ni,ni->n', n_after, q - base),
+                          cfg.plane_weight * wk)
+                J1, J2 = fixed[1] + G1 @ theta, fixed[2] + G2 @ theta
+                # Normal relationship.
+                if cfg.normal_weight > 0:
+                    _add_normal_terms(H, rhs, cfg, G1, G2, fb, fixed, n_after, wk)
+                # Modulus of dilation vs divergence.
+                if cfg.dilation_weight > 0 and (pairs is None
+                                                or cfg.dilation_target != 'isometric'):
+                    delta_obs, wd = _observed_dilation(cfg, kb, k_after, fb, J1, J2, wk)
+                    if wd.any():
+                        _add_dilation_terms(H, rhs, cfg, G1, G2, fb, fixed, theta, J1, J2,
+                                            delta_obs, wd)
+                # Closeness (reverse): after points to the moved before fit points.
+                if cfg.symmetric and pairs is None:
+                    m_tree = cKDTree(moved)
+                    qa = an[fit_a]
+                    dr, bi = m_tree.query(qa)
+                    if cfg.soft_neighbors > 1:
+                        # reverse soft target: the moved before fit points near each after point
+                        qa = qa + (moved[bi] - _soft_target(
+                            m_tree, moved, qa, dr, cfg.soft_neighbors, b_area, b_floor))
+                    keep_r = dr <= cfg.outlier_factor * max(float(np.median(dr)), 1e-12) + 1e-12
+                    wr = keep_r / max(keep_r.sum(), 1)
+                    n_a, _ = after_frames(fit_a)
+                    Br = Bb[bi]
+                    _add_point_to_point(H, rhs, Br, qa - base[bi], w_pt * wr)
+                    _add_kron(H, rhs, [(Br, n_a)], np.einsum('ni,ni->n', n_a, qa - base[bi]),
+                              cfg.plane_weight * wr)
+                # Smoothness (RKHS norm of this level's weights) and a tiny ridge.
+                H4 = H.reshape(K, 3, K, 3)
+                for a in range(3):
+                    H4[:m, a, :m, a] += lam * Gcc
+                H[np.diag_indices_from(H)] += 1e-9 * (1.0 + np.abs(np.diag(H)).max())
+                try:
+                    sol = linalg.solve(H, rhs, assume_a='pos')
+                except (linalg.LinAlgError, ValueError):
+                    sol = linalg.lstsq(H, rhs)[0]
+                theta = sol.reshape(K, 3)
+                moved_new = pb + fixed[0] + Bb @ theta
+                step = float(np.max(np.linalg.norm(moved_new - prev, axis=1)))
+                prev = moved_new
+                rms = float(np.sqrt(np.mean(d[keep] ** 2)))
+                total += 1
+                info = {'iteration': total, 'iterations': per_level * len(levels),
+                        'level': li + 1, 'levels': len(levels), 'sigma': sn * scale,
+                        'rms': rms * scale, 'smoothness': lam, 'moved': step * scale,
+                        'inliers': int(keep.sum()), 'elapsed_s': time.perf_counter() - t0}
+                history.append(info)
+                if self.callback is not None:
+                    self.callback(dict(info))
+                if it >= anneal and step < cfg.tolerance:
+                    level_converged = True
+                    break
+            self._levels.append((cn, sn, affine, theta))
+            fixed = [fixed[0] + Bb @ theta, fixed[1] + G1 @ theta, fixed[2] + G2 @ theta]
+            converged = level_converged
+        self.n_iter_ = total
         self.converged_ = converged
         self.history_ = history
-        self.sigma_ = self._sn * scale
-        self.centres_ = self._cn * scale + mu
-        theta = self._theta.copy()
-        self.weights_ = theta[:M] * scale          # metres
+        self.sigma_ = levels[-1][1] * scale
+        self.sigmas_ = np.array([sn * scale for _, sn in levels])
+        # All levels' centres and weights [m]; centre j has width sigmas_[level_of_centre_[j]].
+        self.centres_ = np.vstack([lv[0] for lv in self._levels]) * scale + mu
+        self.weights_ = np.vstack([lv[3][:lv[0].shape[0]] for lv in self._levels]) * scale
+        self.level_of_centre_ = np.concatenate(
+            [np.full(lv[0].shape[0], i) for i, lv in enumerate(self._levels)])
         self.affine_ = None
         if cfg.affine:
-            A = theta[M:M + 3].T                   # V_aff(xn) = A xn + t
-            t = theta[M + 3] * scale - A @ mu      # in metres, aligned frame
+            cn0, _, _, theta0 = self._levels[0]
+            m0 = cn0.shape[0]
+            A = theta0[m0:m0 + 3].T                # V_aff(xn) = A xn + t
+            t = theta0[m0 + 3] * scale - A @ mu    # in metres, aligned frame
             self.affine_ = (A, t)
         self.result_ = self._evaluate(before, aligned, bn, an, a_tree, cfg, t0)
         return self
-
-    def _add_normal_terms(self, H, rhs, cfg, G1, G2, fb, n_after, wk):
-        n_obs = n_after.copy()
-        if cfg.method == 'full':
-            # n'_obs . (r + J r) = 0: sign-invariant, exact for any motion.
-            m = n_obs
-        else:
-            # First order: n'_obs . r = -(n . J r), with n'_obs on n's side.
-            n_obs[np.einsum('ni,ni->n', n_obs, fb.normals) < 0] *= -1
-            m = fb.normals
-        for G, r in ((G1, fb.r1), (G2, fb.r2)):
-            _add_kron(H, rhs, [(G, m)], -np.einsum('ni,ni->n', n_obs, r),
-                      cfg.normal_weight * wk)
-
-    def _add_dilation_terms(self, H, rhs, cfg, G1, G2, fb, delta_obs, wk):
-        if cfg.method == 'full':
-            # Gauss-Newton on |X'_1 x X'_2| = delta_obs, linearised at the current field.
-            X1 = fb.r1 + G1 @ self._theta
-            X2 = fb.r2 + G2 @ self._theta
-            c = np.cross(X1, X2)
-            delta0 = np.linalg.norm(c, axis=1)
-            u = c / np.maximum(delta0, 1e-12)[:, None]
-            m1, m2 = np.cross(X2, u), np.cross(u, X1)
-            lin = (np.einsum('nk,ka,na->n', G1, self._theta, m1)
-                   + np.einsum('nk,ka,na->n', G2, self._theta, m2))
-            _add_kron(H, rhs, [(G1, m1), (G2, m2)], delta_obs - delta0 + lin,
-                      cfg.dilation_weight * wk)
-        else:
-            # Small deformation: delta ~ 1 + div V = 1 + r1.J r1 + r2.J r2.
-            _add_kron(H, rhs, [(G1, fb.r1), (G2, fb.r2)], delta_obs - 1.0,
-                      cfg.dilation_weight * wk)
 
     def _evaluate(self, before, aligned, bn, an, a_tree, cfg, t0) -> MotionResult:
         """Per-point outputs for every before-point, in chunks."""
         n = bn.shape[0]
         frames = principal_frames(bn, cfg.k_neighbors)
-        disp_n = np.empty((n, 3))
-        dil = np.empty(n)
-        div = np.empty(n)
-        pred_n = np.empty((n, 3))
-        for s in range(0, n, _CHUNK):
-            sl = slice(s, s + _CHUNK)
-            r1, r2 = frames.r1[sl], frames.r2[sl]
-            b, (g1, g2) = self._basis(bn[sl], (r1, r2))
-            disp_n[sl] = b @ self._theta
-            Jr1, Jr2 = g1 @ self._theta, g2 @ self._theta
-            c = np.cross(r1 + Jr1, r2 + Jr2)
-            dil[sl] = np.linalg.norm(c, axis=1)
-            div[sl] = np.einsum('ni,ni->n', r1, Jr1) + np.einsum('ni,ni->n', r2, Jr2)
-            pred_n[sl] = c / np.maximum(dil[sl], 1e-12)[:, None]
+        disp_n, (Jr1, Jr2) = self._field_n(bn, (frames.r1, frames.r2))
+        c = np.cross(frames.r1 + Jr1, frames.r2 + Jr2)
+        dil = np.linalg.norm(c, axis=1)
+        div = np.einsum('ni,ni->n', frames.r1, Jr1) + np.einsum('ni,ni->n', frames.r2, Jr2)
+        pred_n = c / np.maximum(dil, 1e-12)[:, None]
         moved_n = bn + disp_n
         _, qi = a_tree.query(moved_n)
         n_after = np.empty((n, 3))
@@ -613,11 +618,12 @@ class NonrigidMotion:
             normal_residual=np.arccos(np.clip(cosang, 0.0, 1.0)),
             method=cfg.method, iterations=self.n_iter_, converged=self.converged_,
             T_after_before=self.T_after_before_, time_s=time.perf_counter() - t0,
-            num_centres=int(self._cn.shape[0]), sigma=float(self.sigma_))
+            num_centres=int(sum(lv[0].shape[0] for lv in self._levels)),
+            sigma=float(self.sigma_))
 
     # ---------------------------------------------------------------- prediction
     def _check_fitted(self) -> None:
-        if not hasattr(self, '_theta') or not hasattr(self, 'result_'):
+        if not hasattr(self, '_levels') or not hasattr(self, 'result_'):
             raise RuntimeError('NonrigidMotion is not fitted yet; call fit(before, after)')
 
     def predict(self, points) -> Points:
@@ -628,7 +634,7 @@ class NonrigidMotion:
             raise ValueError(f'Expected `points` to have shape (N, 3), got {x.shape}')
         T = self.T_after_before_
         xa = x @ T[:3, :3].T + T[:3, 3]
-        return xa + self._field_n((xa - self._mu) / self._scale) * self._scale - x
+        return xa + self._field_n((xa - self._mu) / self._scale)[0] * self._scale - x
 
     def transform(self, points) -> Points:
         """Return the moved points ``x + predict(x)``."""
@@ -651,13 +657,112 @@ def analyze_motion(before_points, after_points, config: Any = None,
 
 
 # --------------------------------------------------------------------------- internals
-def _annealed(cfg: MotionConfig, it: int) -> float:
-    """Geometric decay of the smoothness weight over the first anneal_iterations."""
-    if cfg.anneal_iterations <= 0 or it >= cfg.anneal_iterations or cfg.smoothness_start <= 0:
+def _annealed(cfg: MotionConfig, it: int, n: int) -> float:
+    """Geometric decay of the smoothness weight over the first ``n`` iterations of a level."""
+    if n <= 0 or it >= n or cfg.smoothness_start <= 0:
         return cfg.smoothness
     lo, hi = max(cfg.smoothness, 1e-12), max(cfg.smoothness_start, cfg.smoothness, 1e-12)
-    f = it / cfg.anneal_iterations
-    return float(hi * (lo / hi) ** f)
+    return float(hi * (lo / hi) ** (it / n))
+
+
+def _level_plan(centres: FloatArray, cfg: MotionConfig, scale: float
+                ) -> List[Tuple[int, float]]:
+    """Coarse-to-fine levels ``(centre count, normalised sigma)``, coarsest first.
+
+    Level ``l`` of ``L`` uses the first ``M / 4^(L-1-l)`` farthest-point centres (a
+    farthest-point prefix is itself an even coarser sampling, about twice the spacing per
+    level on a surface) and a width ``sigma_factor`` times their mean spacing (or the given
+    sigma doubled per coarser level). Each level fits the motion the coarser ones left, so
+    a large smooth bend is taken by wide kernels first, as the annealing of coherent point
+    drift (Myronenko & Song 2010, sec. 7) achieves with a shrinking correspondence width.
+    """
+    m_all = centres.shape[0]
+    plan = []
+    for lvl in range(cfg.scales - 1, -1, -1):
+        m = min(m_all, max(16, int(round(m_all / 4 ** lvl))))
+        if plan and m < 1.5 * plan[-1][0]:
+            continue
+        if cfg.sigma > 0:
+            sn = cfg.sigma / scale * 2.0 ** lvl
+        else:
+            d, _ = cKDTree(centres[:m]).query(centres[:m], k=2)
+            sn = cfg.sigma_factor * float(np.mean(d[:, 1]))
+        plan.append((m, sn))
+    return plan
+
+
+def _soft_target(tree: cKDTree, pts: FloatArray, x: FloatArray, d1: FloatArray,
+                 k: int, area: FloatArray, floor: float) -> FloatArray:
+    """Gaussian-weighted mean of the ``k`` nearest ``pts`` of each ``x`` (sparse E-step).
+
+    The width is the RMS nearest distance, but not below ``floor`` (the squared sample
+    spacing of ``pts``), so the target keeps the grip of the nearest point at large offsets
+    while near convergence it averages over the samples rather than snapping each point
+    onto one of them, a tangential noise of half the spacing (the
+    soft assignment of coherent point drift, Myronenko & Song 2010, eq. (7), restricted to
+    k neighbours). Each point is weighted by the surface area it represents (``area``), so
+    that the mean is not drawn towards densely sampled parts: with a sampling density that
+    varies over the surface the nearest point is biased up the density gradient, which
+    would show as a tangential drift of a motionless surface.
+    """
+    if k <= 1:
+        return pts[tree.query(x)[1]]
+    d, idx = tree.query(x, k=k)
+    s2 = max(float(np.mean(d1 ** 2)), floor, 1e-24)
+    w = np.exp(-0.5 * (d ** 2 - d[:, :1] ** 2) / s2) * area[idx]
+    w /= w.sum(axis=1, keepdims=True)
+    return np.einsum('nk,nki->ni', w, pts[idx])
+
+
+def _observed_dilation(cfg, kb, k_after, fb, J1, J2, wk):
+    """Observed modulus of dilation and the weight of its term at each fit point."""
+    delta_obs = np.ones(kb.shape[0])
+    wd = wk
+    if cfg.dilation_target == 'curvature':
+        # Homothetic relation K' = K / delta where both curvatures are reliable;
+        # elsewhere the curvature says nothing about the stretch (no term).
+        ok = ((np.abs(kb) > cfg.curvature_threshold)
+              & (np.abs(k_after) > cfg.curvature_threshold)
+              & (np.sign(kb) == np.sign(k_after)))
+        delta_obs[ok] = np.clip(kb[ok] / k_after[ok], 0.5, 2.0)
+        wd = wk * ok
+    return delta_obs, wd
+
+
+def _add_normal_terms(H, rhs, cfg, G1, G2, fb, fixed, n_after, wk) -> None:
+    """Normal relationship of the after-surface normal and the motion gradient."""
+    n_obs = n_after.copy()
+    for G, r, Jf in ((G1, fb.r1, fixed[1]), (G2, fb.r2, fixed[2])):
+        if cfg.method == 'full':
+            # n'_obs . (r + J r) = 0: sign-invariant, exact for any motion.
+            target = -np.einsum('ni,ni->n', n_obs, r + Jf)
+            m = n_obs
+        else:
+            # First order: n'_obs . r = -(n . J r), with n'_obs on n's side.
+            n_obs[np.einsum('ni,ni->n', n_obs, fb.normals) < 0] *= -1
+            target = -np.einsum('ni,ni->n', n_obs, r) - np.einsum('ni,ni->n', fb.normals, Jf)
+            m = fb.normals
+        _add_kron(H, rhs, [(G, m)], target, cfg.normal_weight * wk)
+
+
+def _add_dilation_terms(H, rhs, cfg, G1, G2, fb, fixed, theta, J1, J2, delta_obs, wk) -> None:
+    """Modulus of dilation of the motion against the observed one."""
+    if cfg.method == 'full':
+        # Gauss-Newton on |X'_1 x X'_2| = delta_obs, linearised at the current field.
+        X1, X2 = fb.r1 + J1, fb.r2 + J2
+        c = np.cross(X1, X2)
+        delta0 = np.linalg.norm(c, axis=1)
+        u = c / np.maximum(delta0, 1e-12)[:, None]
+        m1, m2 = np.cross(X2, u), np.cross(u, X1)
+        lin = (np.einsum('ni,ni->n', G1 @ theta, m1) + np.einsum('ni,ni->n', G2 @ theta, m2))
+        _add_kron(H, rhs, [(G1, m1), (G2, m2)], delta_obs - delta0 + lin,
+                  cfg.dilation_weight * wk)
+    else:
+        # Small deformation: delta ~ 1 + div V = 1 + r1.J r1 + r2.J r2.
+        div_fixed = (np.einsum('ni,ni->n', fb.r1, fixed[1])
+                     + np.einsum('ni,ni->n', fb.r2, fixed[2]))
+        _add_kron(H, rhs, [(G1, fb.r1), (G2, fb.r2)], delta_obs - 1.0 - div_fixed,
+                  cfg.dilation_weight * wk)
 
 
 def _add_point_to_point(H, rhs, B, target, w) -> None:
