@@ -311,9 +311,9 @@ class VoxelMap:
     With ``keep_features`` the map also keeps local surface features (normal, curvature,
     neighbourhood covariance and its eigenvalues) per point, computed once, when the point
     has entered the map, from its k nearest map points (:meth:`compute_pending_features`),
-    so that the registration target is not re-featured every scan (the per-point
-    covariances of GICP odometry kept in the map, as in Koide et al., "Voxelized GICP for
-    fast and accurate 3D point cloud registration", ICRA 2021).
+    so that the registration target is not re-featured every scan: the plane-like GICP
+    covariances (Segal, Haehnel and Thrun 2009, Sec. III.B) of a map point depend only on its
+    neighbourhood, which changes little once the point is in the map.
     """
 
     def __init__(self, config: LocalMapConfig, keep_features: bool = False) -> None:
