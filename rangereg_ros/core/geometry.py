@@ -10,14 +10,14 @@ from scipy.spatial import cKDTree
 from .types import FloatArray, Normals, Points, Transform
 
 
-PARALLEL_QUERY_MIN = 2000
+PARALLEL_QUERY_MIN = 8000
 
 
 def query_workers(n_queries: int, k: int = 1) -> int:
     """
     Choose the number of threads for a k-d tree query.
 
-    One below ~2000 point-neighbour lookups, where starting threads costs more than it saves
+    One below ~8000 point-neighbour lookups, where starting threads costs more than it saves
     (measured on 2 cores), else all.
     """
     return -1 if n_queries * k >= PARALLEL_QUERY_MIN else 1

@@ -196,8 +196,14 @@ class Registration:
                 if full is not None and sparse:
                     feats = _take_features(full, idx)
             else:
-                idx = np.arange(len(target_pts))
+                idx = None
                 feats = features
+            if idx is None:   # unsampled target: one tree and one feature set for all levels
+                shared = next(iter(by_level.values()), None)
+                if shared is not None:
+                    by_level[li] = shared
+                    continue
+                idx = np.arange(len(target_pts))
             by_level[li] = PreparedTarget(
                 target_pts[idx], f.k_neighbors, f.covariance_epsilon, model=model,
                 organized_shape=organized_shape if len(idx) == len(target_pts) else None,
@@ -269,7 +275,9 @@ class Registration:
                 rel = (abs(prev_cost - cost) / max(prev_cost, 1e-300)
                        if prev_cost is not None else np.inf)
                 prev_cost = cost
-                if (dt < c.convergence.translation_tol and dr < c.convergence.rotation_tol) \
+                # coarse levels only need to hand over a good start: tolerances x scale
+                if (dt < c.convergence.translation_tol * scale
+                        and dr < c.convergence.rotation_tol * scale) \
                         or rel < c.convergence.relative_error_tol:
                     converged = True
                     break
@@ -326,7 +334,7 @@ class Registration:
         c = self.config
         f = c.features
         vp = np.array([f.viewpoint_x, f.viewpoint_y, f.viewpoint_z])
-        needs = self._needs_source_features() or self.metric.needs_target_normals
+        needs = self._needs_source_features()
         sparse = self.sampler.name not in ('voxel', 'all')
         full = None
         if c.sampling_apply_to in ('source', 'both'):
