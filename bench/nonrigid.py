@@ -5,7 +5,8 @@ Cases (Laskov & Kambhamettu, PAMI 2003, sec. 6 style experiments):
   (b) face: the face scan ``face-x.txt`` deformed by a synthetic smile and an opening mouth,
       five magnitudes each;
   (c) real nonrigid pairs ``face-x/face-y`` and ``bunny-x/bunny-y`` (row i <-> row i),
-      rigidly pre-aligned by the core ICP once, the same input for every method.
+      rigidly pre-aligned once by the core ICP (robust preset, from the centroid offset),
+      the same input for every method.
 In every case the before- and after-surfaces are sampled independently (disjoint random
 subsets or independent samples); the error of a before point is ``|x + v(x) - gt(x)|``.
 All methods run in this process on the same data with one BLAS thread each. ``none`` is
@@ -13,6 +14,7 @@ the error of no motion at all (the before points themselves), a reference floor-
 on the face cases most of the surface does not move.
 
 Run:  /work/benchvenv/bin/python bench/nonrigid.py [--quick] [--points N] [--png FILE]
+      [--cases bending,smile,open_mouth,real] [--methods full,small_def,pycpd,none]
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 DATA = REPO.parent / 'shared' / 'data' / 'cpd_nonrigid_probreg'
 
+from rangereg_ros.core.config import load_config  # noqa: E402
 from rangereg_ros.core.icp import register  # noqa: E402
 from rangereg_ros.core.nonrigid import NonrigidMotion  # noqa: E402
 
@@ -91,13 +94,19 @@ def open_mouth(p, deg, zm):
 
 
 # --------------------------------------------------------------------------- methods
+# Paper bends without stretching: the bending cases use the isometric dilation prior
+# (Kambhamettu & Goldgof 1994 assume isometric / homothetic motion for the same reason); the
+# face and real cases use the defaults (no dilation term).
+ISOMETRIC = {'dilation_target': 'isometric', 'dilation_weight': 1.0}
+
+
 def run_ours(method):
-    def fit(before, after):
-        return NonrigidMotion(method=method).fit(before, after).result_.moved
+    def fit(before, after, **options):
+        return NonrigidMotion(method=method, **options).fit(before, after).result_.moved
     return fit
 
 
-def run_cpd(before, after):
+def run_cpd(before, after, **_):
     from pycpd import DeformableRegistration
     mu = before.mean(axis=0)
     s = float(np.sqrt(np.mean(np.sum((before - mu) ** 2, axis=1))))
@@ -106,7 +115,7 @@ def run_cpd(before, after):
     return ty * s + mu
 
 
-def run_none(before, after):
+def run_none(before, after, **_):
     return before.copy()
 
 
@@ -114,10 +123,10 @@ METHODS = [('full', run_ours('full')), ('small_def', run_ours('small_deformation
            ('pycpd', run_cpd), ('none', run_none)]
 
 
-def measure(fn, before, after, gt):
+def measure(fn, before, after, gt, options):
     tracemalloc.start()
     t0 = time.perf_counter()
-    moved = fn(before, after)
+    moved = fn(before, after, **options)
     dt = time.perf_counter() - t0
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
@@ -150,7 +159,13 @@ def cases(args):
         ib, ia = perm[:m], perm[m:2 * m]
         b, a = x[ib], y[ia]
         t0 = time.perf_counter()
-        T = register(b, a).T_target_source
+        # The deformation is large (the bunny's no-motion error is a third of its size):
+        # start from the centroid offset and use the robust (M-estimator) preset, which the
+        # deformed parts do not drag as far as least squares does.
+        init = np.eye(4)
+        init[:3, 3] = a.mean(axis=0) - b.mean(axis=0)
+        T = register(b, a, config=load_config('robust'),
+                     init_T_target_source=init).T_target_source
         print(f'# {name}: rigid pre-alignment by the core ICP {time.perf_counter() - t0:.2f} s',
               flush=True)
         yield 'real', f'{name} x->y', b @ T[:3, :3].T + T[:3, 3], a, y[ib]
@@ -162,6 +177,8 @@ def main(argv=None):
     ap.add_argument('--quick', action='store_true', help='two magnitudes per case')
     ap.add_argument('--seed', type=int, default=0)
     ap.add_argument('--png', default=str(REPO / 'bench' / 'nonrigid_error_curves.png'))
+    ap.add_argument('--cases', default='bending,smile,open_mouth,real',
+                    help='comma-separated subset of the cases')
     ap.add_argument('--methods', default='full,small_def,pycpd,none')
     args = ap.parse_args(argv)
     use = [m for m in METHODS if m[0] in args.methods.split(',')]
@@ -171,10 +188,13 @@ def main(argv=None):
     print(hdr)
     print('-' * len(hdr))
     for case, label, before, after, gt in cases(args):
+        if case not in args.cases.split(','):
+            continue
         size = float(np.linalg.norm(before.max(axis=0) - before.min(axis=0)))
         gt_max = float(np.linalg.norm(gt - before, axis=1).max())
         for name, fn in use:
-            mean, mx, dt, mem = measure(fn, before, after, gt)
+            mean, mx, dt, mem = measure(fn, before, after, gt,
+                                        ISOMETRIC if case == 'bending' else {})
             rows.append((case, label, gt_max, name, mean, mx, size, dt, mem))
             print(f'{case:<11} {label:<12} {gt_max:8.3f} {name:<10} {mean:9.4f} {mx:9.4f} '
                   f'{mean / size:9.5f} {mx / size:9.5f} {dt:7.1f} {mem:8.0f}', flush=True)

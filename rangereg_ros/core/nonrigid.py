@@ -28,6 +28,18 @@ least squares, iterating correspondences and field, on
 * smoothness: the RKHS norm of the RBF part, ``lambda tr(W^T G_cc W)`` (the motion
   coherence term of Myronenko & Song, PAMI 2010, eq. (21)), annealed from strong to weak.
 
+The field is a sum of levels, fitted coarse to fine (``scales``): each coarser level has a
+quarter of the centres (a prefix of the farthest-point order) and about twice the width,
+and each finer level fits what the coarser ones left, so large smooth bends are captured by
+wide kernels before the fine ones can settle into a local minimum. Correspondences are
+found with k-d trees as an area-weighted Gaussian mean of the k nearest points (a sparse
+form of the CPD soft assignment) whose width never falls below the sample spacing, and the
+point-to-point weight decays over the levels (``point_weight_final``): near convergence
+the tangential offset to independently placed samples is sampling noise, and the
+point-to-plane and normal terms carry the fine fit. The dilation term is off by default;
+``dilation_target='isometric'`` is the prior ``delta_obs = 1`` (bending without stretch,
+the assumption of the paper-bending experiments), not used with given correspondences.
+
 ``method='full'`` uses the exact relations above (the dilation one linearised by
 Gauss-Newton at every iteration). ``method='small_deformation'`` uses their first-order
 forms, the small-deformation approximation of Kambhamettu & Goldgof (1994):
@@ -107,8 +119,11 @@ class MotionConfig:
     normal_weight: float = field(default=0.05, metadata={
         'doc': 'weight of the normal relationship n_after . (r + J r) = 0',
         'range': (0.0, None)})
-    dilation_weight: float = field(default=1.0, metadata={
-        'doc': 'weight of the modulus-of-dilation relationship (0: off)',
+    dilation_weight: float = field(default=0.0, metadata={
+        'doc': 'weight of the modulus-of-dilation relationship (0: off; set 1 with '
+               'dilation_target=isometric for surfaces known to bend without stretching: '
+               'it is what keeps large bends from the squeezed local minimum, but it biases '
+               'surfaces that do stretch)',
         'range': (0.0, None)})
     dilation_target: str = field(default='isometric', metadata={
         'doc': 'observed dilation: isometric (1 everywhere: a prior for surfaces that bend '
