@@ -442,7 +442,11 @@ def test_scans_arriving_faster_than_aligned_are_skipped_newest_first(make, rng):
     h = make(FAST + [Parameter('qos.depth', value=10)])
     # small steps, so that any subset of scans can be aligned without a velocity estimate
     scans = [cloud(room_scan(0.3 * i, rng), 5.0 + 0.1 * i) for i in range(6)]
-    for msg in scans:
+    # scan 0 first, aligned alone: it defines the odom frame (were it skipped, the newest
+    # scan would start tracking and there would be nothing to compare with)
+    h.points_pub.publish(scans[0])
+    h.spin_until(lambda: h.node.stats['processed'] == 1)
+    for msg in scans[1:]:        # a burst: published far faster than one scan is aligned
         h.points_pub.publish(msg)
     h.spin_until(lambda: h.node.stats['received'] == 6)
     assert h.node.wait_idle(30.0)
