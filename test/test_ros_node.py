@@ -186,7 +186,7 @@ def test_outdoor_lidar_pair_pose_matches_ground_truth(make, reference):
     assert h.got['residual'][-1].data == pytest.approx(reg.rmse) and 0 < reg.rmse < 0.5
     res = h.got['residuals'][-1]
     assert [f.name for f in res.fields] == ['x', 'y', 'z', 'residual', 'weight']
-    assert res.width == reg.num_correspondences > 1000
+    assert res.width == reg.num_correspondences >= 0.5 * reg.num_source_samples > 300
     cols = conversions.cloud_fields(res, ['x', 'y', 'z', 'residual', 'weight'])
     np.testing.assert_allclose(np.sqrt(np.mean(cols['residual'].astype(float) ** 2)),
                                reg.rmse, rtol=1e-4)

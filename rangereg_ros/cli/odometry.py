@@ -62,8 +62,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         'KITTI .bin, XYZ), as fast as it goes, and write the trajectory.')
     p.add_argument('input', metavar='INPUT', help='bag (rosbag2 folder or .bag) or scan folder')
     p.add_argument('--topic', help='scan topic in the bag (default: the only scan topic)')
-    p.add_argument('--config', default='default', metavar='PRESET_OR_YAML',
-                   help='preset name or YAML file, as the node\'s preset parameter')
+    from rangereg_ros.core.odometry import NODE_DEFAULT_PRESET
+    p.add_argument('--config', default=NODE_DEFAULT_PRESET, metavar='PRESET_OR_YAML',
+                   help='preset name or YAML file, as the node\'s preset parameter '
+                   f'(default: {NODE_DEFAULT_PRESET}, as the node)')
     p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                    help='override a parameter by its dotted name (YAML value), repeatable')
     p.add_argument('--out', metavar='FILE', help='trajectory file (default odometry.tum or '

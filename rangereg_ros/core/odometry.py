@@ -36,6 +36,11 @@ MOTION_PRIORS = ('constant_velocity', 'none')
 
 
 # --------------------------------------------------------------------------- configuration
+#: The registration preset of the node and of ``rangereg odometry`` when none is given
+#: (measured faster than ``default`` at no worse drift on LiDAR sequences: bench/odometry.py).
+NODE_DEFAULT_PRESET = 'lidar_odometry'
+
+
 @dataclass(frozen=True)
 class LocalMapConfig:
     """The bounded voxel map of recent aligned scans (``reference: local_map``)."""

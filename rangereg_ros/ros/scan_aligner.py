@@ -37,6 +37,7 @@ from nav_msgs.msg import Odometry, Path
 import numpy as np
 from rangereg_ros.core.config import ParamSpec
 from rangereg_ros.core.odometry import (guess_from_increment, KissIcpCrosscheck,
+                                        NODE_DEFAULT_PRESET,
                                         pose_from_xyzrpy, ScanPipeline, se3_log)
 from rangereg_ros.core.types import ConfigError, RegistrationError
 from rangereg_ros.ros import conversions
@@ -128,7 +129,7 @@ class ScanAligner(Node):
         self.last_result = None
         self._warned_frames = False
         # -------------------------------------------------------------- parameters
-        preset = declare_preset(self)
+        preset = declare_preset(self, NODE_DEFAULT_PRESET)
         self.schema = ParameterSchema(preset, NODE_SPECS)
         for key in self.schema.unknown_preset_keys:
             self.get_logger().warning(f'preset {preset}: key {key} is not a parameter; ignored')
