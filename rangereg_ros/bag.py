@@ -1,4 +1,5 @@
-"""Bags in and out with the pure-Python ``rosbags`` library (no ``ros2 bag`` needed).
+"""
+Bags in and out with the pure-Python ``rosbags`` library (no ``ros2 bag`` needed).
 
 - :func:`read_scans` decodes PointCloud2 or LaserScan messages from a rosbag2 (sqlite3 or
   mcap) or a ROS 1 ``.bag`` with the duck-typed converters of
@@ -126,7 +127,7 @@ class _Bag:
         return conns
 
     def messages(self, conns, start_ns: Optional[int] = None):
-        """(connection, log time ns, raw) in log-time order; truncation -> BagError."""
+        """Yield (connection, log time ns, raw) in log-time order; truncation -> BagError."""
         count = 0
         try:
             for conn, t, raw in self.reader.messages(connections=conns, start=start_ns):
@@ -192,7 +193,8 @@ def decode_scan(msg: Any, msgtype: str, with_times: bool = True):
 
 def read_scans(path, topic: Optional[str] = None, with_times: bool = True,
                on_skip: Optional[Callable[[int, str], None]] = None) -> Iterator[BagScan]:
-    """Decode the scans of one topic of a bag, in recording order.
+    """
+    Decode the scans of one topic of a bag, in recording order.
 
     A message that does not decode is skipped with a warning (``on_skip(index, reason)`` when
     given, else :func:`warnings.warn`); the other scans still count.
@@ -276,7 +278,8 @@ def _header(ts, stamp_s: float, frame_id: str):
 
 
 def cloud_message(ts, stamp_s: float, frame_id: str, columns: Dict[str, np.ndarray]):
-    """An unorganised PointCloud2 packing ``columns`` (name -> 1-D array) tightly in order.
+    """
+    Build an unorganised PointCloud2 packing ``columns`` (name -> 1-D array) tightly in order.
 
     Each column keeps its dtype (float32, uint16, ...), as drivers lay out e.g. Velodyne's
     ``x y z intensity ring time`` (22-byte points, unaligned floats).
@@ -332,7 +335,8 @@ STORAGES = ('sqlite3', 'mcap', 'ros1')
 
 
 def write_bag(path, records, storage: str = 'sqlite3', typestore=None) -> int:
-    """Write ``(topic, msgtype, log_time_ns, message)`` records; returns the message count.
+    """
+    Write ``(topic, msgtype, log_time_ns, message)`` records; returns the message count.
 
     ``storage``: ``sqlite3`` or ``mcap`` (rosbag2, metadata version 9) or ``ros1`` (a ROS 1
     ``.bag``; build the messages with the ROS 1 typestore, ``typestore('ros1')``).
@@ -368,7 +372,7 @@ def write_bag(path, records, storage: str = 'sqlite3', typestore=None) -> int:
 
 
 def typestore(kind: str = 'ros2'):
-    """The rosbags typestore used for ``ros2`` (Jazzy) or ``ros1`` (Noetic) bags."""
+    """Return the rosbags typestore for ``ros2`` (Jazzy) or ``ros1`` (Noetic) bags."""
     return _typestore(kind)
 
 
@@ -377,7 +381,7 @@ def typestore(kind: str = 'ros2'):
 # --------------------------------------------------------------------------------------------
 
 def message_class(msgtype: str):
-    """The rclpy message class of ``pkg/msg/Name`` (ImportError naming it when absent)."""
+    """Return the rclpy message class of ``pkg/msg/Name`` (ImportError naming it if absent)."""
     pkg, kind, name = msgtype.split('/')
     try:
         return getattr(importlib.import_module(f'{pkg}.{kind}'), name)
@@ -398,7 +402,8 @@ def parse_remaps(remaps: Sequence[str]) -> Dict[str, str]:
 
 
 class BagPlayer:
-    """Publish a bag's messages on ROS topics with the recorded timing.
+    """
+    Publish a bag's messages on ROS topics with the recorded timing.
 
     Parameters
     ----------
@@ -410,6 +415,7 @@ class BagPlayer:
     start : skip the first ``start`` seconds of the bag.
     remap : ``{from_topic: to_topic}``.
     context : rclpy context (default: the global one, which must be initialised).
+
     """
 
     def __init__(self, path, topics: Optional[Sequence[str]] = None, rate: float = 1.0,
@@ -515,7 +521,7 @@ class BagPlayer:
 
 
 def progress_printer(stream=None, every_s: float = 0.5):
-    """A ``progress`` callback printing ``\\r`` lines: messages, bag time, percent."""
+    r"""Make a ``progress`` callback printing ``\r`` lines: messages, bag time, percent."""
     stream = stream or sys.stderr
     state = {'last': 0.0}
 

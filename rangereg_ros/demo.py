@@ -1,4 +1,5 @@
-"""``make demo``: simulate, play into the node across DDS, evaluate against ground truth.
+"""
+``make demo``: simulate, play into the node across DDS, evaluate against ground truth.
 
 1. simulate a short LiDAR sequence (street, VLP-16) into a rosbag2;
 2. start the ``scan_aligner`` executable as a separate process, resolved like ``ros2 run``

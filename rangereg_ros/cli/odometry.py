@@ -1,4 +1,5 @@
-"""``rangereg odometry INPUT``: the node's pipeline, offline, over a bag or a folder of scans.
+"""
+``rangereg odometry INPUT``: the node's pipeline, offline, over a bag or a folder of scans.
 
 The configuration is built exactly as the ``scan_aligner`` node builds it from its parameters
 (:class:`rangereg_ros.ros.parameters.ParameterSchema`: preset, then ``--set`` overrides with
@@ -106,7 +107,7 @@ def parse_sets(items: Iterable[str]) -> Dict[str, Any]:
 
 
 def node_configs(preset: str = 'default', overrides: Optional[Dict[str, Any]] = None):
-    """The ``Configs`` the scan_aligner node builds for ``preset`` plus ``overrides``."""
+    """Build the ``Configs`` the scan_aligner node builds for ``preset`` and ``overrides``."""
     from rangereg_ros.ros.parameters import ParameterSchema
     from rangereg_ros.ros.scan_aligner import NODE_SPECS
     schema = ParameterSchema(preset, NODE_SPECS)
@@ -130,7 +131,7 @@ def _warn(msg: str) -> None:
 
 def folder_scans(folder: Path, scan_rate: float, on_skip: Callable[[str], None]
                  ) -> Tuple[int, Iterator[InputScan]]:
-    """Scans of a folder (sorted by name) read with the core reader; unreadable ones skipped."""
+    """List a folder's scans (by name) read with the core reader; unreadable ones skipped."""
     from rangereg_ros.core.io import CLOUD_EXTENSIONS, read_cloud
     exts = {e.lower() for e in CLOUD_EXTENSIONS}
     files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in exts)

@@ -1,4 +1,5 @@
-"""``rangereg play BAG``: publish a rosbag2 (sqlite3/mcap) or ROS 1 bag onto ROS topics.
+"""
+``rangereg play BAG``: publish a rosbag2 (sqlite3/mcap) or ROS 1 bag onto ROS topics.
 
 Messages are published as the serialized bytes they are in the bag (ROS 1 messages are
 converted to their ROS 2 definitions first), with the recorded timing scaled by ``--rate``.

@@ -1,4 +1,5 @@
-"""``rangereg simulate OUT``: a simulated LiDAR (or 2D laser) sequence as a rosbag2.
+"""
+``rangereg simulate OUT``: a simulated LiDAR (or 2D laser) sequence as a rosbag2.
 
 Writes ``sensor_msgs/PointCloud2`` on ``/points`` (``sensor_msgs/LaserScan`` on ``/scan`` for
 ``laser2d``) and ``geometry_msgs/PoseStamped`` ground truth on ``/ground_truth`` (sensor pose

@@ -1,4 +1,5 @@
-"""Ray-casting range-sensor simulator over analytic scenes (no ROS).
+"""
+Ray-casting range-sensor simulator over analytic scenes (no ROS).
 
 A scene is a set of analytic primitives in a *site* frame (z up, ground at z = 0): infinite
 planes, oriented boxes (yaw about z) and vertical finite cylinders with caps. A sensor model
@@ -41,7 +42,8 @@ _CHUNK = 2048
 
 @dataclass
 class Scene:
-    """Analytic primitives in the site frame (z up, metres).
+    """
+    Analytic primitives in the site frame (z up, metres).
 
     planes: ``normals`` (P, 3) unit and ``offsets`` (P,), the surface ``n . x = c``.
     boxes: ``centers`` (B, 3), ``half_sizes`` (B, 3), ``yaws`` (B,) rad about z.
@@ -70,18 +72,24 @@ class Scene:
 
     def raycast(self, origins: np.ndarray, directions: np.ndarray, max_range: float
                 ) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Nearest intersection of each ray with the scene.
+        """
+        Nearest intersection of each ray with the scene.
 
         Parameters
         ----------
-        origins, directions : (N, 3) arrays in the site frame; directions are unit vectors.
-        max_range : rays are only traced up to this distance (m).
+        origins : (N, 3) array
+            Ray origins in the site frame.
+        directions : (N, 3) array
+            Unit ray directions in the site frame.
+        max_range : float
+            Rays are only traced up to this distance (m).
 
         Returns
         -------
         ranges : (N,) distance to the first hit, ``inf`` when nothing is hit within range.
         normals : (N, 3) unit surface normals at the hits (zero where no hit).
         reflectivity : (N,) reflectivity of the surface hit (zero where no hit).
+
         """
         origins = np.broadcast_to(np.asarray(origins, dtype=float), directions.shape)
         n = directions.shape[0]
@@ -384,7 +392,8 @@ def _rpy_to_matrix(roll, pitch, yaw) -> np.ndarray:
 
 @dataclass
 class Trajectory:
-    """Continuous sensor motion along a path: ``pose(t)`` gives ``T_site_sensor``.
+    """
+    Continuous sensor motion along a path: ``pose(t)`` gives ``T_site_sensor``.
 
     Speed ``v(t) = v0 + a sin(2 pi t / Tv)`` (analytic arc length), lateral offset from the
     path, sensor height, and small roll/pitch/yaw/height oscillations (vehicle body motion).
@@ -431,7 +440,8 @@ class Trajectory:
 
 @dataclass(frozen=True)
 class SensorModel:
-    """Beam pattern, range limits and noise of a range sensor.
+    """
+    Beam pattern, range limits and noise of a range sensor.
 
     Spinning sensors fire all ``elevations_deg`` beams at each azimuth step; the azimuth
     decreases with time (clockwise seen from above, as Velodyne sensors spin). A 2D scanner
@@ -487,7 +497,8 @@ def _street_curve(amplitude=6.0, wavelength=160.0):
 
 def street(length: float = 300.0, seed: int = 0, planar: bool = False
            ) -> Tuple[Scene, Trajectory]:
-    """An urban street: ground, building blocks with gaps, parked cars, poles and trees.
+    """
+    Build an urban street: ground, building blocks with gaps, parked cars, poles and trees.
 
     The road follows a gentle S-curve along x; the sensor drives in the right lane at about
     8 m/s, 1.73 m above the road, with small body roll/pitch (none when ``planar``).
@@ -580,7 +591,8 @@ def _ellipse_curve(a=9.0, b=5.0):
 
 
 def indoor(seed: int = 0, planar: bool = False) -> Tuple[Scene, Trajectory]:
-    """An indoor hall 30 m x 20 m x 3 m: walls, partitions, pillars, shelves and furniture.
+    """
+    Build an indoor hall 30 m x 20 m x 3 m: walls, partitions, pillars, shelves and furniture.
 
     The sensor loops an ellipse (9 m x 5 m half axes) at about 1.2 m/s, 0.6 m above the floor
     (0.3 m for a planar 2D scanner), with small roll/pitch (none when ``planar``).
@@ -643,7 +655,8 @@ SCENES = {'street': street, 'indoor': indoor}
 
 @dataclass
 class SimScan:
-    """One simulated scan, points in the sensor frame at the scan stamp (or at their own time).
+    """
+    One simulated scan, points in the sensor frame at the scan stamp (or at their own time).
 
     ``times`` (s, relative to ``stamp``) is set only for swept scans; ``ring`` is the beam
     index. For a 2D scanner ``ranges`` (``inf`` for no return) and the angles of the
@@ -769,7 +782,8 @@ class Sequence:
 def make_sequence(scene: str = 'street', sensor: str = 'vlp16', frames: int = 50,
                   sweep: bool = False, seed: int = 0, rate: float = 10.0, t0: float = 1.0e9
                   ) -> Sequence:
-    """Build a simulated sequence (scene and trajectory layout depend on ``seed``).
+    """
+    Build a simulated sequence (scene and trajectory layout depend on ``seed``).
 
     ``t0`` is the stamp of the first scan in seconds (default 1e9, i.e. 2001-09-09, so that
     stamps look like wall-clock times).

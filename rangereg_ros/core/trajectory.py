@@ -1,4 +1,5 @@
-"""Trajectory files (TUM, KITTI) and odometry error metrics (no ROS).
+"""
+Trajectory files (TUM, KITTI) and odometry error metrics (no ROS).
 
 Metrics:
 
@@ -32,7 +33,8 @@ KITTI_LENGTHS = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
 
 @dataclass
 class Trajectory:
-    """Stamped poses: ``stamps`` (K,) seconds (None for KITTI files), ``poses`` (K, 4, 4).
+    """
+    Stamped poses: ``stamps`` (K,) seconds (None for KITTI files), ``poses`` (K, 4, 4).
 
     ``poses[k]`` is ``T_world_sensor`` at ``stamps[k]``.
     """
@@ -222,7 +224,8 @@ def write_trajectory(path, stamps: Sequence[float], poses: np.ndarray, fmt: str 
 
 def associate(est: Trajectory, gt: Trajectory, max_diff: float = 0.02
               ) -> Tuple[np.ndarray, np.ndarray]:
-    """Index pairs (i_est, i_gt) matched by time stamp.
+    """
+    Index pairs (i_est, i_gt) matched by time stamp.
 
     Each estimate takes the nearest ground-truth stamp within ``max_diff`` seconds; matches
     are one-to-one (closest pairs first, as TUM's associate.py). Without stamps on either
@@ -261,7 +264,8 @@ def associate(est: Trajectory, gt: Trajectory, max_diff: float = 0.02
 
 def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = False
             ) -> Tuple[np.ndarray, float]:
-    """Least-squares ``dst ~ s R src + t`` (Umeyama 1991, Eqs. (34)-(42)).
+    """
+    Least-squares ``dst ~ s R src + t`` (Umeyama 1991, Eqs. (34)-(42)).
 
     Returns the 4x4 ``T_dst_src`` (rotation and translation; scale applied to the rotation
     block only when ``with_scale``) and the scale.
@@ -314,7 +318,8 @@ def _stats(a: np.ndarray) -> Dict[str, float]:
 
 
 def ate(P: np.ndarray, Q: np.ndarray, align: bool = True) -> Tuple[np.ndarray, np.ndarray]:
-    """Per-pose position errors (m) of estimate ``P`` vs ground truth ``Q`` and the alignment.
+    """
+    Per-pose position errors (m) of estimate ``P`` vs ground truth ``Q`` and the alignment.
 
     With ``align`` the estimate is first moved by the Umeyama rigid transform ``T_gt_est``.
     """
@@ -325,7 +330,7 @@ def ate(P: np.ndarray, Q: np.ndarray, align: bool = True) -> Tuple[np.ndarray, n
 
 def relative_errors(P: np.ndarray, Q: np.ndarray, pairs: np.ndarray
                     ) -> Tuple[np.ndarray, np.ndarray]:
-    """Translation (m) and rotation (rad) of ``E = (Q_i^-1 Q_j)^-1 (P_i^-1 P_j)`` per pair."""
+    """Compute translation (m) and rotation (rad) of ``E = (Q_i^-1 Q_j)^-1 (P_i^-1 P_j)``."""
     if len(pairs) == 0:
         return np.zeros(0), np.zeros(0)
     i, j = pairs[:, 0], pairs[:, 1]
@@ -356,7 +361,8 @@ def distance_pairs(dist: np.ndarray, delta: float, step: int = 1) -> np.ndarray:
 
 def kitti_drift(P: np.ndarray, Q: np.ndarray, lengths: Optional[Sequence[float]] = None,
                 step: int = 10) -> Dict[str, Any]:
-    """KITTI odometry drift (Geiger et al. 2012 devkit, ``calcSequenceErrors``).
+    """
+    KITTI odometry drift (Geiger et al. 2012 devkit, ``calcSequenceErrors``).
 
     Returns ``{'translation_pct', 'rotation_deg_per_100m', 'segments', 'lengths',
     'standard', 'note', 'per_length'}``.
