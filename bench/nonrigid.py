@@ -94,12 +94,9 @@ def open_mouth(p, deg, zm):
 
 
 # --------------------------------------------------------------------------- methods
-# Paper bends without stretching: the bending cases use the isometric dilation prior
-# (Kambhamettu & Goldgof 1994 assume isometric / homothetic motion for the same reason); the
-# face and real cases use the defaults (no dilation term).
-ISOMETRIC = {'dilation_target': 'isometric', 'dilation_weight': 1.0}
-
-
+# Every case uses the defaults, including the isometric dilation prior (paper bends without
+# stretching; skin nearly so). The synthetic bunny deformation stretches: there
+# ``--bunny-no-prior`` adds a row with the prior off (dilation_weight=0).
 def run_ours(method):
     def fit(before, after, **options):
         return NonrigidMotion(method=method, **options).fit(before, after).result_.moved
@@ -177,6 +174,8 @@ def main(argv=None):
     ap.add_argument('--quick', action='store_true', help='two magnitudes per case')
     ap.add_argument('--seed', type=int, default=0)
     ap.add_argument('--png', default=str(REPO / 'bench' / 'nonrigid_error_curves.png'))
+    ap.add_argument('--bunny-no-prior', action='store_true',
+                    help='also run the full method on the bunny with dilation_weight=0')
     ap.add_argument('--cases', default='bending,smile,open_mouth,real',
                     help='comma-separated subset of the cases')
     ap.add_argument('--methods', default='full,small_def,pycpd,none')
@@ -193,11 +192,16 @@ def main(argv=None):
         size = float(np.linalg.norm(before.max(axis=0) - before.min(axis=0)))
         gt_max = float(np.linalg.norm(gt - before, axis=1).max())
         for name, fn in use:
-            mean, mx, dt, mem = measure(fn, before, after, gt,
-                                        ISOMETRIC if case == 'bending' else {})
+            mean, mx, dt, mem = measure(fn, before, after, gt, {})
             rows.append((case, label, gt_max, name, mean, mx, size, dt, mem))
             print(f'{case:<11} {label:<12} {gt_max:8.3f} {name:<10} {mean:9.4f} {mx:9.4f} '
                   f'{mean / size:9.5f} {mx / size:9.5f} {dt:7.1f} {mem:8.0f}', flush=True)
+        if args.bunny_no_prior and label.startswith('bunny'):
+            mean, mx, dt, mem = measure(run_ours('full'), before, after, gt,
+                                        {'dilation_weight': 0.0})
+            print(f'{case:<11} {label:<12} {gt_max:8.3f} {"full dil=0":<10} {mean:9.4f} '
+                  f'{mx:9.4f} {mean / size:9.5f} {mx / size:9.5f} {dt:7.1f} {mem:8.0f}',
+                  flush=True)
     print('sizes: bending sheet diagonal 2.236 m; face bbox diagonal in mm; '
           'errors in the data units')
     _plot(rows, args.png)

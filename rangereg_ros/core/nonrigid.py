@@ -36,9 +36,10 @@ found with k-d trees as an area-weighted Gaussian mean of the k nearest points (
 form of the CPD soft assignment) whose width never falls below the sample spacing, and the
 point-to-point weight decays over the levels (``point_weight_final``): near convergence
 the tangential offset to independently placed samples is sampling noise, and the
-point-to-plane and normal terms carry the fine fit. The dilation term is off by default;
-``dilation_target='isometric'`` is the prior ``delta_obs = 1`` (bending without stretch,
-the assumption of the paper-bending experiments), not used with given correspondences.
+point-to-plane and normal terms carry the fine fit. The default observed dilation is the
+isometric prior ``delta_obs = 1`` (bending without stretch: the assumption of the paper-
+bending experiments, and nearly true of skin); it is not used with given correspondences,
+and ``dilation_weight=0`` turns it off for surfaces that stretch.
 
 ``method='full'`` uses the exact relations above (the dilation one linearised by
 Gauss-Newton at every iteration). ``method='small_deformation'`` uses their first-order
@@ -119,11 +120,10 @@ class MotionConfig:
     normal_weight: float = field(default=0.05, metadata={
         'doc': 'weight of the normal relationship n_after . (r + J r) = 0',
         'range': (0.0, None)})
-    dilation_weight: float = field(default=0.0, metadata={
-        'doc': 'weight of the modulus-of-dilation relationship (0: off; set 1 with '
-               'dilation_target=isometric for surfaces known to bend without stretching: '
-               'it is what keeps large bends from the squeezed local minimum, but it biases '
-               'surfaces that do stretch)',
+    dilation_weight: float = field(default=1.0, metadata={
+        'doc': 'weight of the modulus-of-dilation relationship (0: off). With the isometric '
+               'target it keeps large bends out of the squeezed local minimum and damps '
+               'tangential drift, but biases surfaces that do stretch: set 0 for those',
         'range': (0.0, None)})
     dilation_target: str = field(default='isometric', metadata={
         'doc': 'observed dilation: isometric (1 everywhere: a prior for surfaces that bend '
