@@ -215,7 +215,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     print(f'      node published {len(node_poses)} poses for {args.frames} scans '
           f'({t_node:.1f} s)')
     print('[3/4] running our pipeline offline and kiss-icp on the same scans')
-    configs = node_configs('default')
+    configs = node_configs()   # the node's default preset, as the node started above
     scans = (InputScan(s.index, s.stamp_s, s.points, s.times, str(s.index))
              for s in read_scans(bag, '/points' if not seq.sensor.planar else '/scan'))
     offline = run_pipeline(scans, configs, crosscheck=True)

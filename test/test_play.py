@@ -8,6 +8,7 @@ import sys
 import numpy as np
 from rangereg_ros.bag import read_scans
 from rangereg_ros.cli.odometry import InputScan, node_configs, run_pipeline
+from rangereg_ros.core.odometry import NODE_DEFAULT_PRESET
 from rangereg_ros.cli.simulate import write_sequence
 from rangereg_ros.core.simulate import make_sequence
 from rangereg_ros.demo import hermetic_env, play_into_node
@@ -21,7 +22,7 @@ def test_play_into_node_matches_offline(tmp_path):
     stamps, poses, log = play_into_node(bag, params, tmp_path, rate=0.1, expected=6,
                                         env=hermetic_env())
     assert len(poses) == 6, (stamps, log[-2000:])
-    configs = node_configs('default', {'max_range': 30.0})
+    configs = node_configs(NODE_DEFAULT_PRESET, {'max_range': 30.0})   # the node's default
     offline = run_pipeline((InputScan(s.index, s.stamp_s, s.points, s.times, str(s.index))
                             for s in read_scans(bag, '/points')), configs)
     assert np.allclose(stamps, offline.stamps, atol=1e-9)

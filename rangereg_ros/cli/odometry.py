@@ -106,11 +106,12 @@ def parse_sets(items: Iterable[str]) -> Dict[str, Any]:
     return out
 
 
-def node_configs(preset: str = 'default', overrides: Optional[Dict[str, Any]] = None):
+def node_configs(preset: Optional[str] = None, overrides: Optional[Dict[str, Any]] = None):
     """Build the ``Configs`` the scan_aligner node builds for ``preset`` and ``overrides``."""
     from rangereg_ros.ros.parameters import ParameterSchema
+    from rangereg_ros.core.odometry import NODE_DEFAULT_PRESET
     from rangereg_ros.ros.scan_aligner import NODE_SPECS
-    schema = ParameterSchema(preset, NODE_SPECS)
+    schema = ParameterSchema(preset or NODE_DEFAULT_PRESET, NODE_SPECS)
     values = schema.defaults()
     for k, v in (overrides or {}).items():
         if k not in schema.by_name:
