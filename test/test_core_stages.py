@@ -140,8 +140,12 @@ def test_degeneracy_flags_a_corridor():
 
 
 def test_init_is_projected_onto_so3_and_results_stay_rigid(scans):
-    """A tracker composes poses; rounding drift in the init must not grow (it did: x1.5
-    per scan through invert(), until the pose was 13 % non-orthonormal after 26 scans)."""
+    """
+    Project a slightly non-rigid init onto SO(3) and return a rigid result.
+
+    A tracker composes poses; rounding drift in the init must not grow (it did: x1.5 per
+    scan through invert(), until the pose was 13 % non-orthonormal after 26 scans).
+    """
     source, target = scans
     init = np.eye(4)
     init[:3, :3] *= 1.0 + 1e-4                     # slightly off SO(3), as drift leaves it

@@ -1,4 +1,5 @@
-"""Nonrigid surface-motion analysis: one Gaussian-RBF motion field over the whole surface.
+"""
+Nonrigid surface-motion analysis: one Gaussian-RBF motion field over the whole surface.
 
 The motion of the before-surface is the field (Laskov & Kambhamettu, PAMI 2003, sec. 4)
 
@@ -257,7 +258,8 @@ def _coerce(name: str, value: Any, tp: type) -> Any:
 # --------------------------------------------------------------------------- results
 @dataclass
 class MotionResult:
-    """Per-point motion of the before-surface (all arrays have N rows, SI units).
+    """
+    Per-point motion of the before-surface (all arrays have N rows, SI units).
 
     ``displacement`` is the total motion (rigid pre-alignment included); ``matched`` the
     closest after-surface point to the moved point and ``matched_index`` its row;
@@ -333,7 +335,8 @@ ProgressCallback = Callable[[Dict[str, Any]], None]
 
 # --------------------------------------------------------------------------- estimator
 class NonrigidMotion:
-    """Gaussian-RBF motion field between a before- and an after-surface.
+    """
+    Gaussian-RBF motion field between a before- and an after-surface.
 
     scikit-learn style: ``__init__`` stores hyperparameters (a :class:`MotionConfig` and/or
     keyword overrides), :meth:`fit` learns ``centres_``, ``weights_``, ``affine_``,
@@ -408,7 +411,8 @@ class NonrigidMotion:
 
     # ---------------------------------------------------------------- fitting
     def fit(self, before, after, correspondences=None) -> 'NonrigidMotion':
-        """Estimate the motion field taking ``before`` onto ``after``.
+        """
+        Estimate the motion field taking ``before`` onto ``after``.
 
         Parameters
         ----------
@@ -662,7 +666,8 @@ class NonrigidMotion:
 def analyze_motion(before_points, after_points, config: Any = None,
                    correspondences=None,
                    callback: Optional[ProgressCallback] = None) -> MotionResult:
-    """One call: fit the motion of ``before_points`` onto ``after_points``.
+    """
+    One call: fit the motion of ``before_points`` onto ``after_points``.
 
     ``config`` is a :class:`MotionConfig`, a dict of (``motion.``-prefixed or plain) field
     values, or None for the defaults.
@@ -682,7 +687,8 @@ def _annealed(cfg: MotionConfig, it: int, n: int) -> float:
 
 def _level_plan(centres: FloatArray, cfg: MotionConfig, scale: float
                 ) -> List[Tuple[int, float]]:
-    """Coarse-to-fine levels ``(centre count, normalised sigma)``, coarsest first.
+    """
+    Coarse-to-fine levels ``(centre count, normalised sigma)``, coarsest first.
 
     Level ``l`` of ``L`` uses the first ``M / 4^(L-1-l)`` farthest-point centres (a
     farthest-point prefix is itself an even coarser sampling, about twice the spacing per
@@ -708,7 +714,8 @@ def _level_plan(centres: FloatArray, cfg: MotionConfig, scale: float
 
 def _soft_target(tree: cKDTree, pts: FloatArray, x: FloatArray, d1: FloatArray,
                  k: int, area: FloatArray, floor: float) -> FloatArray:
-    """Gaussian-weighted mean of the ``k`` nearest ``pts`` of each ``x`` (sparse E-step).
+    """
+    Gaussian-weighted mean of the ``k`` nearest ``pts`` of each ``x`` (sparse E-step).
 
     The width is the RMS nearest distance, but not below ``floor`` (the squared sample
     spacing of ``pts``), so the target keeps the grip of the nearest point at large offsets
@@ -745,7 +752,7 @@ def _observed_dilation(cfg, kb, k_after, fb, J1, J2, wk):
 
 
 def _add_normal_terms(H, rhs, cfg, G1, G2, fb, fixed, n_after, wk) -> None:
-    """Normal relationship of the after-surface normal and the motion gradient."""
+    """Add the normal relationship of the after-surface normal and the motion gradient."""
     n_obs = n_after.copy()
     for G, r, Jf in ((G1, fb.r1, fixed[1]), (G2, fb.r2, fixed[2])):
         if cfg.method == 'full':

@@ -1,4 +1,5 @@
-"""Differential geometry of sampled surfaces from local quadric fits.
+"""
+Differential geometry of sampled surfaces from local quadric fits.
 
 At every point a quadric ``z = a x^2 + b x y + c y^2 + d x + e y + f`` is fitted by least
 squares to its k nearest neighbours, expressed in the PCA frame of the neighbourhood
@@ -31,7 +32,8 @@ from .types import FloatArray, Normals, Points
 
 @dataclass
 class SurfaceFrames:
-    """Per-point differential geometry of a sampled surface.
+    """
+    Per-point differential geometry of a sampled surface.
 
     Attributes
     ----------
@@ -78,7 +80,8 @@ def principal_frames(points: Points, k_neighbors: int = 20,
                      tree: Optional[cKDTree] = None,
                      viewpoint: Optional[Sequence[float]] = None,
                      chunk: int = 20000) -> SurfaceFrames:
-    """Principal frames, curvatures and first fundamental form from k-NN quadric fits.
+    """
+    Principal frames, curvatures and first fundamental form from k-NN quadric fits.
 
     Parameters
     ----------
