@@ -7,7 +7,7 @@ small_gicp replaces drift). Prints per sequence and method: KITTI drift (% and d
 shorter segments when the run is under 100 m, as the evaluator says), ATE (aligned RMSE),
 milliseconds per scan and our time relative to kiss-icp's, measured in this process.
 
-Usage: python bench/odometry.py [--frames 120] [--presets default,point_to_plane]
+Usage: python bench/odometry.py [--frames 120] [--presets lidar_odometry,default]
 """
 
 from __future__ import annotations
@@ -66,7 +66,7 @@ def fmt_row(seq, method, ev_or_pair, ms, kiss_ms, n):
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--frames', type=int, default=130)
-    ap.add_argument('--presets', default='default,point_to_plane')
+    ap.add_argument('--presets', default='lidar_odometry,default')
     ap.add_argument('--sequences', default='all',
                     help='comma list of street,street_swept,indoor,indoor_swept,outdoor_pair')
     args = ap.parse_args()
