@@ -372,13 +372,6 @@ class Registration:
         if corr.target_normals is None and (self.metric.needs_target_normals
                                             or mn is not None):
             corr.target_normals = tgt.normals[corr.target_idx]
-        if cov is not None:
-            R = T[:3, :3]
-            corr.source_cov = np.matmul(np.matmul(R, cov[si]), R.T)
-            if tgt.model is not None:
-                corr.target_cov = _plane_cov(corr.target_normals, tgt.covariance_epsilon)
-            else:
-                corr.target_cov = tgt.covariances[corr.target_idx]
         ctx = RejectionContext(scale=scale, source=moved, target=tgt, resolution=res)
         for rej in self.rejectors:
             if len(corr) == 0:
@@ -391,6 +384,13 @@ class Registration:
         nz = w > 0
         if not nz.all():
             corr, w = corr.subset(nz), w[nz]
+        if cov is not None:   # covariances only for the surviving pairs (the metric's input)
+            R = T[:3, :3]
+            corr.source_cov = np.matmul(np.matmul(R, cov[corr.source_idx]), R.T)
+            if tgt.model is not None:
+                corr.target_cov = _plane_cov(corr.target_normals, tgt.covariance_epsilon)
+            else:
+                corr.target_cov = tgt.covariances[corr.target_idx]
         return corr, w
 
     def _uncertainty(self, corr: Correspondences, w, pts):

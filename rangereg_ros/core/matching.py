@@ -108,9 +108,9 @@ MATCHERS: Registry[Matcher] = Registry('matching')
 
 
 def _pairs(src_idx, tgt_idx, source, target: PreparedTarget, tgt_points=None,
-           tgt_normals=None) -> Correspondences:
+           tgt_normals=None, distances=None) -> Correspondences:
     tp = target.points[tgt_idx] if tgt_points is None else tgt_points
-    d = np.linalg.norm(source[src_idx] - tp, axis=1)
+    d = np.linalg.norm(source[src_idx] - tp, axis=1) if distances is None else distances
     return Correspondences(source_idx=src_idx, target_idx=tgt_idx,
                            source_points=source[src_idx], target_points=tp, distances=d,
                            target_normals=tgt_normals)
@@ -142,7 +142,7 @@ class ClosestPointMatcher(_Checked):
         d, j = target.tree.query(source, k=1, distance_upper_bound=bound,
                                  workers=query_workers(len(source)))
         keep = np.flatnonzero(np.isfinite(d))
-        return _pairs(keep, j[keep], source, target)
+        return _pairs(keep, j[keep], source, target, distances=d[keep])
 
 
 @MATCHERS.register('normal_shooting')
