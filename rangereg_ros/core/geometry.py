@@ -97,15 +97,23 @@ def so3_log(R: FloatArray) -> FloatArray:
 def se3_exp(xi: FloatArray) -> Transform:
     """Exponential map of a twist ``xi = (omega, v)`` (rotation first)."""
     w, v = xi[:3], xi[3:]
+    return make_transform(so3_exp(w), _se3_V(w) @ v)
+
+
+def _se3_V(w: FloatArray) -> FloatArray:
+    """The matrix V of the SE(3) exponential, ``t = V v`` (Rodrigues' series)."""
     theta = float(np.linalg.norm(w))
-    R = so3_exp(w)
     K = skew(w)
     if theta < 1e-12:
-        V = np.eye(3) + 0.5 * K
-    else:
-        V = (np.eye(3) + (1 - np.cos(theta)) / theta**2 * K
-             + (theta - np.sin(theta)) / theta**3 * (K @ K))
-    return make_transform(R, V @ v)
+        return np.eye(3) + 0.5 * K
+    return (np.eye(3) + (1 - np.cos(theta)) / theta**2 * K
+            + (theta - np.sin(theta)) / theta**3 * (K @ K))
+
+
+def se3_log(T: Transform) -> FloatArray:
+    """Return the twist ``(omega, v)`` (rotation first) of ``T``; ``se3_exp`` inverts it."""
+    w = so3_log(T[:3, :3])
+    return np.concatenate([w, np.linalg.solve(_se3_V(w), T[:3, 3])])
 
 
 def rotation_angle(R: FloatArray) -> float:

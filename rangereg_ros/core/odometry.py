@@ -28,7 +28,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from .config import _coerce, _field_type, ParamSpec, RegistrationConfig, unflatten
-from .geometry import invert, project_planar, skew, so3_log, transform_points
+from .geometry import invert, project_planar, se3_log, transform_points
 from .types import ConfigError, RegistrationError, Transform
 
 REFERENCES = ('previous', 'local_map', 'model')
@@ -189,19 +189,6 @@ def _replace(cls: type, obj: Any, values: Dict[str, Any], prefix: str) -> Any:
 
 
 # --------------------------------------------------------------------------- SE(3) helpers
-def se3_log(T: Transform) -> np.ndarray:
-    """Return the twist ``(omega, v)`` (rotation first) of T; se3_exp inverts it."""
-    w = so3_log(T[:3, :3])
-    theta = float(np.linalg.norm(w))
-    K = skew(w)
-    if theta < 1e-12:
-        V = np.eye(3) + 0.5 * K
-    else:
-        V = (np.eye(3) + (1 - np.cos(theta)) / theta**2 * K
-             + (theta - np.sin(theta)) / theta**3 * (K @ K))
-    return np.concatenate([w, np.linalg.solve(V, T[:3, 3])])
-
-
 def scale_motion(delta: Transform, s: float) -> Transform:
     """``exp(s log(delta))``: the same constant-velocity motion over ``s`` times the interval."""
     from .geometry import se3_exp
