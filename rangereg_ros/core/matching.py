@@ -116,6 +116,17 @@ def _pairs(src_idx, tgt_idx, source, target: PreparedTarget, tgt_points=None,
                            target_normals=tgt_normals)
 
 
+def _candidates(source: Points, target: PreparedTarget, k: int, max_distance: float):
+    """Find the k nearest target points within the gate: (distances, indices, valid), (N, k)."""
+    k = min(k, len(target))
+    bound = max_distance if np.isfinite(max_distance) else np.inf
+    d, j = target.tree.query(source, k=k, distance_upper_bound=bound,
+                             workers=query_workers(len(source), k))
+    d, j = d.reshape(len(source), k), j.reshape(len(source), k)
+    valid = np.isfinite(d)
+    return d, np.where(valid, j, 0), valid
+
+
 class _Checked:
     needs_source_normals = False
 
@@ -159,13 +170,7 @@ class NormalShootingMatcher(_Checked):
     needs_source_normals = True
 
     def __call__(self, source, target, max_distance, source_normals=None):
-        k = min(self.k, len(target))
-        bound = max_distance if np.isfinite(max_distance) else np.inf
-        d, j = target.tree.query(source, k=k, distance_upper_bound=bound,
-                                 workers=query_workers(len(source), k))
-        d, j = d.reshape(len(source), k), j.reshape(len(source), k)
-        valid = np.isfinite(d)
-        jj = np.where(valid, j, 0)
+        d, jj, valid = _candidates(source, target, self.k, max_distance)
         off = target.points[jj] - source[:, None, :]
         along = np.einsum('nkj,nj->nk', off, source_normals)
         perp_sq = np.einsum('nkj,nkj->nk', off, off) - along**2
@@ -299,13 +304,7 @@ class CompatibleMatcher(_Checked):
 
     def __call__(self, source, target, max_distance, source_normals=None,
                  source_curvature=None):
-        k = min(self.k, len(target))
-        bound = max_distance if np.isfinite(max_distance) else np.inf
-        d, j = target.tree.query(source, k=k, distance_upper_bound=bound,
-                                 workers=query_workers(len(source), k))
-        d, j = d.reshape(len(source), k), j.reshape(len(source), k)
-        valid = np.isfinite(d)
-        jj = np.where(valid, j, 0)
+        d, jj, valid = _candidates(source, target, self.k, max_distance)
         cos = np.abs(np.einsum('nkj,nj->nk', target.normals[jj], source_normals))
         valid &= cos >= np.cos(self.max_normal_angle)
         if source_curvature is not None:
