@@ -14,7 +14,7 @@ T_2D = pose(0.03, -0.02, 0.0, yaw=0.04)
 
 
 def _box_mesh():
-    """A 1.0 x 0.6 x 0.3 box with a 0.2 m ridge on top (no symmetry left)."""
+    """Build a 1.0 x 0.6 x 0.3 box with a 0.2 m ridge on top (no symmetry left)."""
     v = np.array([[0, 0, 0], [1, 0, 0], [1, .6, 0], [0, .6, 0],
                   [0, 0, .3], [1, 0, .3], [1, .6, .3], [0, .6, .3], [.3, .3, .5]], float)
     f = np.array([[0, 2, 1], [0, 3, 2], [0, 1, 5], [0, 5, 4], [1, 2, 6], [1, 6, 5],
@@ -24,7 +24,7 @@ def _box_mesh():
 
 
 def _room_polyline():
-    """A 2-D room outline with a pillar: closed polyline segments."""
+    """Build a 2-D room outline with a pillar from closed polyline segments."""
     outer = [(-3, -2), (3, -2), (3, 2), (1, 2), (1, 2.5), (-3, 2.5)]
     pillar = [(0.5, -0.5), (1.2, -0.5), (1.2, 0.3), (0.5, 0.3)]
     starts, ends = [], []
