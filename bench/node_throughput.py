@@ -14,6 +14,10 @@ on each scan, so that their milliseconds per scan are compared under the same ma
 
     python bench/node_throughput.py [--duration 60] [--rate 10] [--points 120000]
         [--params-file config/node_default.yaml] [--set key:=value ...] [--offline-scans 100]
+        [--live-scans]
+
+The clouds are generated before the timed run (``--live-scans`` generates each while
+publishing, which takes the publisher most of a core on a 2-core machine).
 """
 
 from __future__ import annotations
@@ -149,6 +153,9 @@ def main() -> int:
     ap.add_argument('--points', type=int, default=120000)
     ap.add_argument('--params-file', default=str(REPO / 'config' / 'node_default.yaml'))
     ap.add_argument('--set', action='append', default=[], metavar='KEY:=VALUE')
+    ap.add_argument('--live-scans', action='store_true',
+                    help='generate each scan while publishing (costs the publisher most of a '
+                    'core) instead of before the timed run')
     ap.add_argument('--offline-scans', type=int, default=100,
                     help='scans for the offline comparison with kiss-icp (0 skips it)')
     args = ap.parse_args()
@@ -220,28 +227,45 @@ def main() -> int:
     mem = []
     stop = threading.Event()
 
+    period = 1.0 / args.rate
+    n_total = int(round(args.duration * args.rate))
+    clouds = []
+    if not args.live_scans:
+        # ray-casting a scan takes a good part of a core; done before the timed run, the
+        # publisher only stamps and sends, so the bench measures the node
+        t = time.perf_counter()
+        for i in range(n_total):
+            clouds.append(conversions.points_to_cloud(
+                street.scan(street.pose(i * period), args.points), Header(frame_id='lidar')))
+        print(f'pre-generated {n_total} clouds in {time.perf_counter() - t:.1f} s')
+    cpu = {}
+
     def publish_loop() -> None:
-        period = 1.0 / args.rate
-        n_total = int(round(args.duration * args.rate))
         t0 = time.monotonic()
-        nxt = street.scan(street.pose(0.0), args.points)
+        cpu['start'] = (time.process_time(), t0)
+        nxt = clouds[0] if clouds else conversions.points_to_cloud(
+            street.scan(street.pose(0.0), args.points), Header(frame_id='lidar'))
         for i in range(n_total):
             sim_t = i * period
             T = street.pose(sim_t)
-            pts = nxt
+            msg = nxt
             target = t0 + i * period
             while time.monotonic() < target:
                 time.sleep(min(0.002, target - time.monotonic()))
-            stamp = time.time()
-            h = Header(frame_id='lidar')
-            h.stamp = conversions.sec_to_stamp(stamp)
-            truth[round(conversions.stamp_to_sec(h.stamp), 9)] = T
-            pub.publish(conversions.points_to_cloud(pts, h))
+            conversions.sec_to_stamp(time.time(), msg.header.stamp)
+            truth[round(conversions.stamp_to_sec(msg.header.stamp), 9)] = T
+            pub.publish(msg)
             published[0] += 1
             if i % int(args.rate) == 0:
                 mem.append((time.monotonic() - t0, rss_kib(node_proc.pid)))
             if i + 1 < n_total:
-                nxt = street.scan(street.pose(sim_t + period), args.points)
+                if clouds:
+                    clouds[i] = None          # free what was sent
+                    nxt = clouds[i + 1]
+                else:
+                    nxt = conversions.points_to_cloud(street.scan(
+                        street.pose(sim_t + period), args.points), Header(frame_id='lidar'))
+        cpu['end'] = (time.process_time(), time.monotonic())
         stop.set()
 
     th = threading.Thread(target=publish_loop, daemon=True)
@@ -278,6 +302,10 @@ def main() -> int:
               f'diagnostics samples): p50 {np.percentile(pm, 50):.1f} ms  p95 '
               f'{np.percentile(pm, 95):.1f} ms  max {pm.max():.1f} ms; map points '
               f'{diag.get("map_points")}')
+    if 'end' in cpu:
+        busy = (cpu['end'][0] - cpu['start'][0]) / (cpu['end'][1] - cpu['start'][1])
+        print(f'publisher process CPU during the run: {100 * busy:.0f} % of a core '
+              f'({"scans generated live" if args.live_scans else "scans pre-generated"})')
     print(f'load average (1 min) at start {load0[0]:.2f}, at end {os.getloadavg()[0]:.2f} '
           f'({os.cpu_count()} cores)')
     if mem:

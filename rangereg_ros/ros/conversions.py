@@ -183,6 +183,26 @@ def _times_to_relative_seconds(t: np.ndarray, stamp_s: float) -> np.ndarray:
     return t
 
 
+def _packed_xyz(msg: Any, x: np.ndarray) -> Optional[np.ndarray]:
+    """
+    (N, 3) float64 in one pass when x, y, z are consecutive float32 (the common layout).
+
+    ``x`` is the decoded column from :func:`cloud_fields` (a strided view of the message
+    buffer, already validated), so y and z are read at the next two float32 addresses.
+    Returns None for any other layout.
+    """
+    if x.dtype != np.dtype('<f4') or x.ndim != 1 or x.size == 0 \
+            or x.strides[0] % 4 or x.strides[0] < 12:
+        return None
+    offsets = {str(f.name): (int(f.offset), int(f.datatype)) for f in msg.fields}
+    ox = offsets['x'][0]
+    if offsets.get('y') != (ox + 4, FLOAT32) or offsets.get('z') != (ox + 8, FLOAT32):
+        return None
+    xyz = np.lib.stride_tricks.as_strided(x, shape=(x.size, 3), strides=(x.strides[0], 4),
+                                          writeable=False)
+    return xyz.astype(np.float64)
+
+
 def cloud_to_points(msg: Any, with_times: bool = True) -> CloudData:
     """Decode a PointCloud2 to finite (N, 3) float64 points and optional per-point times."""
     stamp_s = stamp_to_sec(msg.header.stamp)
@@ -193,9 +213,11 @@ def cloud_to_points(msg: Any, with_times: bool = True) -> CloudData:
         names.append(tfield)
     cols = cloud_fields(msg, names)
     with np.errstate(invalid='ignore', over='ignore'):
-        pts = np.column_stack([cols['x'].astype(np.float64), cols['y'].astype(np.float64),
-                               cols['z'].astype(np.float64)]) if cols['x'].size \
-            else np.zeros((0, 3))
+        pts = _packed_xyz(msg, cols['x'])
+        if pts is None:
+            pts = np.column_stack([cols['x'].astype(np.float64), cols['y'].astype(np.float64),
+                                   cols['z'].astype(np.float64)]) if cols['x'].size \
+                else np.zeros((0, 3))
     num_raw = int(pts.shape[0])
     finite = np.isfinite(pts).all(axis=1)
     times = None

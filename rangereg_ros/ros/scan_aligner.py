@@ -26,10 +26,11 @@ from __future__ import annotations
 
 from collections import deque
 import json
+import os
 import sys
 import threading
 import time
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Tuple
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
@@ -171,8 +172,8 @@ class ScanAligner(Node):
         self._last_error = ''
         self._crosscheck_dev = None
         # motion analysis (issue 5)
-        self._prev_scan_odom: Optional[np.ndarray] = None
-        self._last_scan_odom: Optional[np.ndarray] = None
+        self._prev_scan: Optional[Tuple[np.ndarray, np.ndarray]] = None   # (T_odom_sensor, pts)
+        self._last_scan: Optional[Tuple[np.ndarray, np.ndarray]] = None
         self._motion_busy = False
         if analyze_motion is not None:
             self._field_pub = self.create_publisher(PointCloud2, '~/motion_field', 1)
@@ -337,8 +338,9 @@ class ScanAligner(Node):
             self.stats['processed'] += 1
             self.last_result = res
             self._last_error = ''
-            self._prev_scan_odom = self._last_scan_odom
-            self._last_scan_odom = _transform(res.T_odom_sensor, res.points)
+            # kept in the sensor frame with its pose; ~/analyze_motion transforms on demand
+            self._prev_scan = self._last_scan
+            self._last_scan = (res.T_odom_sensor, res.points)
             cc = None
             if n['crosscheck.kiss_icp']:
                 cc = self._run_crosscheck(res, data.times)
@@ -385,17 +387,23 @@ class ScanAligner(Node):
         self._odom_pub.publish(od)
         with self._lock:
             self._path.append(ps)
+            poses = list(self._path)
+        # rclpy converts every pose of a Path in Python on each publish (68 ms for 5000 poses
+        # on the 2-core bench machine) and builds ~/residuals from every matched point, so
+        # both are only built when someone listens
+        if self._path_pub.get_subscription_count() > 0:
             path = Path()
             path.header = ps.header
-            path.poses = list(self._path)
-        self._path_pub.publish(path)
+            path.poses = poses
+            self._path_pub.publish(path)
         self._rmse_pub.publish(Float64(data=float(res.rmse)))
-        rc = res.residual_cloud()
-        hdr = type(in_header)()
-        hdr.stamp = in_header.stamp
-        hdr.frame_id = odom_frame
-        self._res_pub.publish(conversions.points_to_cloud(
-            rc[:, :3], hdr, residual=rc[:, 3], weight=rc[:, 4]))
+        if self._res_pub.get_subscription_count() > 0:
+            rc = res.residual_cloud()
+            hdr = type(in_header)()
+            hdr.stamp = in_header.stamp
+            hdr.frame_id = odom_frame
+            self._res_pub.publish(conversions.points_to_cloud(
+                rc[:, :3], hdr, residual=rc[:, 3], weight=rc[:, 4]))
         if cc is not None:
             cps = PoseStamped()
             cps.header = ps.header
@@ -466,7 +474,7 @@ class ScanAligner(Node):
     def _reset_trajectory(self) -> None:
         self._path.clear()
         self._odom_at_last_scan = None
-        self._prev_scan_odom = self._last_scan_odom = None
+        self._prev_scan = self._last_scan = None
         self.last_result = None
         if self._crosscheck is not None:
             self._crosscheck.reset()
@@ -500,7 +508,7 @@ class ScanAligner(Node):
                 response.success = False
                 response.message = 'an analysis is already running'
                 return response
-            after = self._last_scan_odom
+            after = _in_odom(self._last_scan)
             if self.configs.node['motion.reference'] == 'model':
                 if self.configs.pipeline.reference != 'model':
                     response.success = False
@@ -508,7 +516,7 @@ class ScanAligner(Node):
                     return response
                 before = self.pipeline.map_points()
             else:
-                before = self._prev_scan_odom
+                before = _in_odom(self._prev_scan)
             if before is None or after is None or len(before) < 10 or len(after) < 10:
                 response.success = False
                 response.message = ('not enough data: ~/analyze_motion needs two aligned '
@@ -591,12 +599,59 @@ class ScanAligner(Node):
         super().destroy_node()
 
 
-def _transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
-    return points @ T[:3, :3].T + T[:3, 3]
+def _in_odom(scan: Optional[Tuple[np.ndarray, np.ndarray]]) -> Optional[np.ndarray]:
+    """A stored (T_odom_sensor, sensor-frame points) scan in the odom frame."""
+    if scan is None:
+        return None
+    T_odom_sensor, points = scan
+    return points @ np.ascontiguousarray(T_odom_sensor[:3, :3].T) + T_odom_sensor[:3, 3]
+
+
+_BLAS_SET_THREADS = ('openblas_set_num_threads', 'openblas_set_num_threads64_',
+                     'scipy_openblas_set_num_threads', 'scipy_openblas_set_num_threads64_')
+
+
+def limit_blas_threads(num_threads: int = 1) -> int:
+    """
+    Set the thread count of every OpenBLAS loaded in this process; return how many were set.
+
+    The node's matrix products are tall and thin ((N, 3) @ (3, 3), 6x6 normal equations), which
+    threading does not speed up; but OpenBLAS' threads spin after each call and compete with the
+    executor thread and the sensor driver for the cores. Measured on the 2-core bench
+    machine: ``bench/node_throughput.py`` node time per scan 202 ms -> see the README. Called
+    by :func:`main` unless ``OPENBLAS_NUM_THREADS`` or ``OMP_NUM_THREADS`` is set (numpy is
+    imported before ``main`` runs, so setting the variable here would have no effect).
+    """
+    import ctypes
+    paths = set()
+    try:
+        with open('/proc/self/maps') as maps:
+            for line in maps:
+                path = line.rsplit(None, 1)[-1]
+                if 'openblas' in os.path.basename(path).lower() and '.so' in path:
+                    paths.add(path)
+    except OSError:     # not Linux: leave the defaults
+        return 0
+    done = 0
+    for path in sorted(paths):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in _BLAS_SET_THREADS:
+            fn = getattr(lib, name, None)
+            if fn is not None:
+                fn(ctypes.c_int(num_threads))
+                done += 1
+                break
+    return done
 
 
 def main(args: Optional[List[str]] = None) -> int:
     """Entry point (``ros2 run rangereg_ros scan_aligner``)."""
+    if not (os.environ.get('OPENBLAS_NUM_THREADS') or os.environ.get('OMP_NUM_THREADS')):
+        import scipy.linalg  # noqa: F401 - load scipy's own OpenBLAS so that it is limited too
+        limit_blas_threads(1)
     rclpy.init(args=args)
     node = None
     try:
