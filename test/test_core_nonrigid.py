@@ -219,3 +219,23 @@ def test_core_nonrigid_prealign_with_icp():
     e_normal = np.abs(np.einsum('ij,ij->i', e, n_after))
     assert e_normal[inner].mean() < 0.005
     assert np.linalg.norm(e, axis=1)[inner].mean() < 0.1
+
+
+def test_core_nonrigid_motionless_uneven_surface_gives_no_motion(field_fit):
+    rng = np.random.default_rng(5)
+    before = _patch(rng, 1500)
+    # the same surface, sampled independently and unevenly (denser towards +x)
+    after = _patch(rng, 1500)
+    after[:, 0] = 2.0 * np.sqrt(rng.uniform(0.0, 1.0, 1500)) - 1.0
+    after[:, 2] = 0.2 * np.sin(2 * after[:, 0]) * np.cos(2 * after[:, 1])
+    kw = dict(max_centres=80, max_fit_points=1500, iterations=30)
+    free = NonrigidMotion(zero_motion_check=False, **kw).fit(before, after)
+    checked = NonrigidMotion(**kw).fit(before, after)
+    drift = np.linalg.norm(free.result_.displacement, axis=1).mean()
+    assert drift > 0.003, drift       # sampling alone makes the free field slide
+    assert checked.zero_motion_
+    assert np.abs(checked.result_.displacement).max() < 1e-12
+    assert np.abs(checked.predict(before[:10])).max() < 1e-12
+    # ... while a real motion passes the check
+    for est in field_fit[1].values():
+        assert not est.zero_motion_

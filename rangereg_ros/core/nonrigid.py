@@ -42,6 +42,17 @@ isometric prior ``delta_obs = 1`` (bending without stretch: the assumption of th
 bending experiments, and nearly true of skin); it is not used with given correspondences,
 and ``dilation_weight=0`` turns it off for surfaces that stretch.
 
+Closeness of independently sampled surfaces fixes the motion along the normal but hardly
+along the surface (the aperture problem): on an unevenly sampled surface soft and closest-
+point targets are biased up the density gradient and towards the interior at borders, and
+the field slides sideways. Every level after the coarsest (``tangential_levels``) therefore
+pays ``tangential_weight * ((r1.dV)^2 + (r2.dV)^2)`` for the tangential part of its own
+increment ``dV`` (the coarse levels still take large tangential motion such as bending),
+and at the end the field is kept only if it lowers the symmetric point-to-plane distance
+between the surfaces below that of no motion (``zero_motion_check``): otherwise the
+surfaces coincide within the sampling spacing and the fitted field explains nothing but
+sampling noise. Neither applies to given correspondences.
+
 ``method='full'`` uses the exact relations above (the dilation one linearised by
 Gauss-Newton at every iteration). ``method='small_deformation'`` uses their first-order
 forms, the small-deformation approximation of Kambhamettu & Goldgof (1994):
@@ -118,6 +129,14 @@ class MotionConfig:
     plane_weight: float = field(default=1.0, metadata={
         'doc': 'weight of point-to-plane closeness (after-surface normal)',
         'range': (0.0, None)})
+    tangential_weight: float = field(default=10.0, metadata={
+        'doc': 'weight of a penalty on the tangential part (along r1, r2 of the before-'
+               'surface) of each finer level\'s motion: closest-point and point-to-plane '
+               'closeness barely constrain sliding along a smooth surface, so without it an '
+               'unevenly sampled surface drifts sideways', 'range': (0.0, None)})
+    tangential_levels: int = field(default=1, metadata={
+        'doc': 'the tangential penalty skips this many of the coarsest levels',
+        'range': (0, 6)})
     normal_weight: float = field(default=0.05, metadata={
         'doc': 'weight of the normal relationship n_after . (r + J r) = 0',
         'range': (0.0, None)})
@@ -152,6 +171,11 @@ class MotionConfig:
     affine: bool = field(default=False, metadata={
         'doc': 'add an affine part A x + t to the RBF field (off: it favours a squeezed '
                'local minimum under large bending)'})
+    zero_motion_check: bool = field(default=True, metadata={
+        'doc': 'return no nonrigid motion when the fitted field does not lower the symmetric '
+               'point-to-plane distance between the surfaces (found correspondences only): '
+               'surfaces that already coincide within the sampling spacing have nothing '
+               'for the field to explain but sampling noise'})
     prealign: bool = field(default=False, metadata={
         'doc': 'rigidly pre-align before to after with the core ICP first'})
     seed: int = field(default=0, metadata={
@@ -559,6 +583,13 @@ class NonrigidMotion:
                     _add_point_to_point(H, rhs, Br, qa - base[bi], w_pt * wr)
                     _add_kron(H, rhs, [(Br, n_a)], np.einsum('ni,ni->n', n_a, qa - base[bi]),
                               cfg.plane_weight * wr)
+                # Tangential sliding of this level's increment (found correspondences only:
+                # given pairs do constrain the tangential motion).
+                if cfg.tangential_weight > 0 and li >= cfg.tangential_levels and pairs is None:
+                    _add_kron(H, rhs, [(Bb, fb.r1)], np.zeros(Bb.shape[0]),
+                              cfg.tangential_weight * wk)
+                    _add_kron(H, rhs, [(Bb, fb.r2)], np.zeros(Bb.shape[0]),
+                              cfg.tangential_weight * wk)
                 # Smoothness (RKHS norm of this level's weights) and a tiny ridge.
                 H4 = H.reshape(K, 3, K, 3)
                 for a in range(3):
@@ -587,6 +618,17 @@ class NonrigidMotion:
             self._levels.append((cn, sn, affine, theta))
             fixed = [fixed[0] + Bb @ theta, fixed[1] + G1 @ theta, fixed[2] + G2 @ theta]
             converged = level_converged
+        self.zero_motion_ = False
+        if cfg.zero_motion_check and pairs is None:
+            zero = [np.zeros_like(pb)] * 3
+            d_fit = _symmetric_plane_distance(pb, fb, fixed, a_tree, an, fit_a, after_frames)
+            d_zero = _symmetric_plane_distance(pb, fb, zero, a_tree, an, fit_a, after_frames)
+            history.append({'zero_motion_check': True, 'distance_fit': d_fit * scale,
+                            'distance_zero': d_zero * scale})
+            if not d_fit < d_zero:
+                self.zero_motion_ = True
+                self._levels = [(cn, sn, affine, np.zeros_like(theta))
+                                for cn, sn, affine, theta in self._levels]
         self.n_iter_ = total
         self.converged_ = converged
         self.history_ = history
@@ -734,6 +776,27 @@ def _soft_target(tree: cKDTree, pts: FloatArray, x: FloatArray, d1: FloatArray,
     w = np.exp(-0.5 * (d ** 2 - d[:, :1] ** 2) / s2) * area[idx]
     w /= w.sum(axis=1, keepdims=True)
     return np.einsum('nk,nki->ni', w, pts[idx])
+
+
+def _symmetric_plane_distance(pb, fb, fixed, a_tree, an, fit_a, after_frames) -> float:
+    """
+    Mean symmetric point-to-plane distance of the moved before fit points and the after one.
+
+    Forward: moved point to its nearest after point along that point's normal; reverse:
+    after fit point to its nearest moved point along the moved normal ``(r1 + J r1) x
+    (r2 + J r2)``. Unlike the closest-point distance it does not reward sliding the samples
+    of one surface onto those of the other (the tangential offset of independent samples).
+    """
+    moved = pb + fixed[0]
+    _, qi = a_tree.query(moved)
+    n_after, _ = after_frames(qi)
+    fwd = np.abs(np.einsum('ni,ni->n', moved - an[qi], n_after))
+    c = np.cross(fb.r1 + fixed[1], fb.r2 + fixed[2])
+    n_moved = c / np.maximum(np.linalg.norm(c, axis=1), 1e-12)[:, None]
+    qa = an[fit_a]
+    _, bi = cKDTree(moved).query(qa)
+    rev = np.abs(np.einsum('ni,ni->n', qa - moved[bi], n_moved[bi]))
+    return float(fwd.mean() + rev.mean())
 
 
 def _observed_dilation(cfg, kb, k_after, fb, J1, J2, wk):
