@@ -103,6 +103,10 @@ def offline(args, street: 'Street', n: int) -> None:
     from rangereg_ros.core.config import read_yaml_config
     from rangereg_ros.core.geometry import invert, transform_error
     from rangereg_ros.core.odometry import KissIcpCrosscheck, ScanPipeline
+    from rangereg_ros.ros.scan_aligner import limit_blas_threads
+    if not (os.environ.get('OPENBLAS_NUM_THREADS') or os.environ.get('OMP_NUM_THREADS')):
+        import scipy.linalg  # noqa: F401 - load scipy's OpenBLAS too
+        limit_blas_threads(1)     # as the node does (scan_aligner.main)
     params = _flat(read_yaml_config(Path(args.params_file)))
     for kv in args.set:
         k, v = kv.split(':=', 1)
@@ -133,7 +137,8 @@ def offline(args, street: 'Street', n: int) -> None:
             t_kiss.append(time.perf_counter() - t)
             err_kiss.append(transform_error(Tk, truth)[0])
     a = np.array(t_ours[1:]) * 1e3
-    print(f'offline, {n} scans of the same scene ({preset} + {args.params_file}), load average '
+    print(f'offline, {n} scans of the same scene ({preset} + {args.params_file}, one BLAS '
+          f'thread as in the node), load average '
           f'{os.getloadavg()[0]:.2f}:')
     print(f'  ours      {a.mean():6.1f} ms/scan (p50 {np.percentile(a, 50):.1f}, p95 '
           f'{np.percentile(a, 95):.1f})  final error {err_ours[-1]:.3f} m, max '
@@ -251,7 +256,7 @@ def main() -> int:
             msg = nxt
             target = t0 + i * period
             while time.monotonic() < target:
-                time.sleep(min(0.002, target - time.monotonic()))
+                time.sleep(max(0.0, min(0.002, target - time.monotonic())))
             conversions.sec_to_stamp(time.time(), msg.header.stamp)
             truth[round(conversions.stamp_to_sec(msg.header.stamp), 9)] = T
             pub.publish(msg)
@@ -268,7 +273,13 @@ def main() -> int:
         cpu['end'] = (time.process_time(), time.monotonic())
         stop.set()
 
-    th = threading.Thread(target=publish_loop, daemon=True)
+    def publish_all() -> None:
+        try:
+            publish_loop()
+        finally:
+            stop.set()     # also when the loop fails: the main thread stops spinning
+
+    th = threading.Thread(target=publish_all, daemon=True)
     th.start()
     while not stop.is_set():
         executor.spin_once(timeout_sec=0.05)

@@ -617,8 +617,9 @@ def limit_blas_threads(num_threads: int = 1) -> int:
 
     The node's matrix products are tall and thin ((N, 3) @ (3, 3), 6x6 normal equations), which
     threading does not speed up; but OpenBLAS' threads spin after each call and compete with the
-    executor thread and the sensor driver for the cores. Measured on the 2-core bench
-    machine: ``bench/node_throughput.py`` node time per scan 202 ms -> see the README. Called
+    executor thread and the sensor driver for the cores. On the shared 2-core machine,
+    ``bench/node_throughput.py --duration 60`` went from 301 to 433 of 600 scans processed
+    (node time per scan p50 210 -> 136 ms, latency p50 249 -> 172 ms) with this. Called
     by :func:`main` unless ``OPENBLAS_NUM_THREADS`` or ``OMP_NUM_THREADS`` is set (numpy is
     imported before ``main`` runs, so setting the variable here would have no effect).
     """
