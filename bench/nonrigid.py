@@ -96,7 +96,9 @@ def open_mouth(p, deg, zm):
 # --------------------------------------------------------------------------- methods
 # Every case uses the defaults, including the isometric dilation prior (paper bends without
 # stretching; skin nearly so). The synthetic bunny deformation stretches: there
-# ``--bunny-no-prior`` adds a row with the prior off (dilation_weight=0).
+# ``--bunny-no-prior`` adds a row with both priors against stretching off: the isometric
+# dilation prior (dilation_weight=0) and the penalty on tangential sliding of the finer
+# levels (tangential_weight=0), since a stretching surface does slide along itself.
 def run_ours(method):
     def fit(before, after, **options):
         return NonrigidMotion(method=method, **options).fit(before, after).result_.moved
@@ -175,7 +177,8 @@ def main(argv=None):
     ap.add_argument('--seed', type=int, default=0)
     ap.add_argument('--png', default=str(REPO / 'bench' / 'nonrigid_error_curves.png'))
     ap.add_argument('--bunny-no-prior', action='store_true',
-                    help='also run the full method on the bunny with dilation_weight=0')
+                    help='also run the full method on the bunny with dilation_weight=0 and '
+                    'tangential_weight=0')
     ap.add_argument('--cases', default='bending,smile,open_mouth,real',
                     help='comma-separated subset of the cases')
     ap.add_argument('--methods', default='full,small_def,pycpd,none')
@@ -198,8 +201,8 @@ def main(argv=None):
                   f'{mean / size:9.5f} {mx / size:9.5f} {dt:7.1f} {mem:8.0f}', flush=True)
         if args.bunny_no_prior and label.startswith('bunny'):
             mean, mx, dt, mem = measure(run_ours('full'), before, after, gt,
-                                        {'dilation_weight': 0.0})
-            print(f'{case:<11} {label:<12} {gt_max:8.3f} {"full dil=0":<10} {mean:9.4f} '
+                                        {'dilation_weight': 0.0, 'tangential_weight': 0.0})
+            print(f'{case:<11} {label:<12} {gt_max:8.3f} {"full nopri":<10} {mean:9.4f} '
                   f'{mx:9.4f} {mean / size:9.5f} {mx / size:9.5f} {dt:7.1f} {mem:8.0f}',
                   flush=True)
     print('sizes: bending sheet diagonal 2.236 m; face bbox diagonal in mm; '

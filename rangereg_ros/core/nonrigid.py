@@ -133,7 +133,8 @@ class MotionConfig:
         'doc': 'weight of a penalty on the tangential part (along r1, r2 of the before-'
                'surface) of each finer level\'s motion: closest-point and point-to-plane '
                'closeness barely constrain sliding along a smooth surface, so without it an '
-               'unevenly sampled surface drifts sideways', 'range': (0.0, None)})
+               'unevenly sampled surface drifts sideways; a surface that stretches does slide '
+               'along itself: set 0 (with dilation_weight=0) for those', 'range': (0.0, None)})
     tangential_levels: int = field(default=1, metadata={
         'doc': 'the tangential penalty skips this many of the coarsest levels',
         'range': (0, 6)})
