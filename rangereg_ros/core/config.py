@@ -50,18 +50,17 @@ def _field_type(cls: type, f: dataclasses.Field) -> Tuple[type, Optional[type]]:
     return tp, None
 
 
-def _coerce(name: str, value: Any, tp: type, elem: Optional[type]) -> Any:
-    """Strictly coerce a YAML/CLI/ROS value to the declared type, or raise ConfigError."""
+def coerce_value(name: str, value: Any, tp: type, elem: Optional[type] = None) -> Any:
+    """Strictly coerce a YAML, CLI or ROS value to the declared type, or raise ConfigError."""
+    import numpy as np
     if tp is bool:
-        if isinstance(value, bool):
-            return value
-        if isinstance(value, str) and value.lower() in ('true', 'false'):
-            return value.lower() == 'true'
+        if isinstance(value, (bool, np.bool_)):
+            return bool(value)
+        if isinstance(value, str) and value.lower() in ('true', 'false', '1', '0'):
+            return value.lower() in ('true', '1')
         raise ConfigError(f'{name} expects a bool, got {value!r}')
     if tp is int:
-        if isinstance(value, bool):
-            raise ConfigError(f'{name} expects an integer, got {value!r}')
-        if isinstance(value, (int,)) or (hasattr(value, 'dtype') and value.dtype.kind in 'iu'):
+        if isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_)):
             return int(value)
         if isinstance(value, str):
             try:
@@ -70,16 +69,19 @@ def _coerce(name: str, value: Any, tp: type, elem: Optional[type]) -> Any:
                 pass
         raise ConfigError(f'{name} expects an integer, got {value!r}')
     if tp is float:
-        if isinstance(value, bool):
-            raise ConfigError(f'{name} expects a number, got {value!r}')
-        if isinstance(value, (int, float)):
-            return float(value)
-        if isinstance(value, str):
+        if isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
+                value, (bool, np.bool_)):
+            v = float(value)
+        elif isinstance(value, str):
             try:
-                return float(value)
+                v = float(value)
             except ValueError:
-                pass
-        raise ConfigError(f'{name} expects a number, got {value!r}')
+                raise ConfigError(f'{name} expects a number, got {value!r}') from None
+        else:
+            raise ConfigError(f'{name} expects a number, got {value!r}')
+        if not np.isfinite(v):
+            raise ConfigError(f'{name} must be finite, got {value!r}')
+        return v
     if tp is str:
         if isinstance(value, str):
             return value
@@ -92,7 +94,7 @@ def _coerce(name: str, value: Any, tp: type, elem: Optional[type]) -> Any:
             value = [v.strip() for v in s.split(',') if v.strip()]
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f'{name} expects a list, got {value!r}')
-        return tuple(_coerce(f'{name}[{i}]', v, elem or str, None) for i, v in enumerate(value))
+        return tuple(coerce_value(f'{name}[{i}]', v, elem or str) for i, v in enumerate(value))
     return value
 
 
@@ -120,7 +122,7 @@ def _replace_dataclass(owner: str, obj: Any, values: Dict[str, Any]) -> Any:
     kw = {}
     for k, v in values.items():
         tp, elem = _field_type(type(obj), names[k])
-        kw[k] = _coerce(f'{owner}.{k}', v, tp, elem)
+        kw[k] = coerce_value(f'{owner}.{k}', v, tp, elem)
     try:
         new = dataclasses.replace(obj, **kw)
     except ConfigError:
@@ -190,7 +192,7 @@ class StageConfig:
         for k, v in values.items():
             if k == self.key:
                 tp = list if self.multiple else str
-                new.method = _coerce(f'{self.stage}.{k}', v, tp, str)
+                new.method = coerce_value(f'{self.stage}.{k}', v, tp, str)
             elif k in new.options:
                 if not isinstance(v, dict):
                     raise ConfigError(f'{self.stage}.{k} must be a mapping of parameters')
@@ -354,13 +356,13 @@ class RegistrationConfig:
                     raise ConfigError(f'{key} must be a mapping, got {value!r}')
                 value = dict(value)
                 if key == 'sampling' and 'apply_to' in value:
-                    new.sampling_apply_to = _coerce('sampling.apply_to', value.pop('apply_to'),
-                                                    str, None)
+                    new.sampling_apply_to = coerce_value(
+                        'sampling.apply_to', value.pop('apply_to'), str)
                 setattr(new, key, getattr(new, key).updated(value))
             elif key in ('metric', 'solver', 'dof'):
                 if isinstance(value, dict) and set(value) == {'method'}:
                     value = value['method']
-                setattr(new, key, _coerce(key, value, str, None))
+                setattr(new, key, coerce_value(key, value, str, None))
             elif key in _SECTION_TYPES:
                 if not isinstance(value, dict):
                     raise ConfigError(f'{key} must be a mapping, got {value!r}')

@@ -75,6 +75,7 @@ import numpy as np
 from scipy import linalg
 from scipy.spatial import cKDTree
 
+from .config import coerce_value
 from .registry import check_range
 from .surface import principal_frames
 from .types import ConfigError, FloatArray, IntArray, Points, RegistrationError
@@ -233,51 +234,13 @@ class MotionConfig:
             raise ConfigError(f'unknown motion parameter(s) '
                               f'{", ".join("motion." + str(u) for u in unknown)}; known: '
                               f'{", ".join(sorted(names))}')
-        kw = {k: _coerce(f'motion.{k}', v, hints[k]) for k, v in flat.items()}
+        kw = {k: coerce_value(f'motion.{k}', v, hints[k]) for k, v in flat.items()}
         try:
             return dataclasses.replace(self, **kw)
         except (TypeError, ValueError) as err:
             if isinstance(err, ConfigError):
                 raise
             raise ConfigError(f'motion: {err}') from None
-
-
-def _coerce(name: str, value: Any, tp: type) -> Any:
-    """Strictly coerce a YAML / CLI / ROS value to ``tp`` or raise ConfigError."""
-    if tp is bool:
-        if isinstance(value, (bool, np.bool_)):
-            return bool(value)
-        if isinstance(value, str) and value.lower() in ('true', 'false', '1', '0'):
-            return value.lower() in ('true', '1')
-        raise ConfigError(f'{name} expects a bool, got {value!r}')
-    if tp is int:
-        if isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_)):
-            return int(value)
-        if isinstance(value, str):
-            try:
-                return int(value)
-            except ValueError:
-                pass
-        raise ConfigError(f'{name} expects an integer, got {value!r}')
-    if tp is float:
-        if isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
-                value, (bool, np.bool_)):
-            v = float(value)
-        elif isinstance(value, str):
-            try:
-                v = float(value)
-            except ValueError:
-                raise ConfigError(f'{name} expects a number, got {value!r}') from None
-        else:
-            raise ConfigError(f'{name} expects a number, got {value!r}')
-        if not np.isfinite(v):
-            raise ConfigError(f'{name} must be finite, got {value!r}')
-        return v
-    if tp is str:
-        if isinstance(value, str):
-            return value
-        raise ConfigError(f'{name} expects a string, got {value!r}')
-    return value
 
 
 # --------------------------------------------------------------------------- results

@@ -27,7 +27,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .config import _coerce, _field_type, ParamSpec, RegistrationConfig, unflatten
+from .config import _field_type, coerce_value, ParamSpec, RegistrationConfig, unflatten
 from .geometry import invert, project_planar, se3_log, transform_points
 from .types import ConfigError, RegistrationError, Transform
 
@@ -168,7 +168,7 @@ def _replace(cls: type, obj: Any, values: Dict[str, Any], prefix: str) -> Any:
     kw = {}
     for k, v in values.items():
         tp, elem = _field_type(cls, names[k])
-        kw[k] = _coerce(prefix + k, v, tp, elem)
+        kw[k] = coerce_value(prefix + k, v, tp, elem)
     try:
         new = dataclasses.replace(obj, **kw)
     except (TypeError, ValueError) as err:
