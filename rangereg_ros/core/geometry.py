@@ -101,7 +101,7 @@ def se3_exp(xi: FloatArray) -> Transform:
 
 
 def _se3_V(w: FloatArray) -> FloatArray:
-    """The matrix V of the SE(3) exponential, ``t = V v`` (Rodrigues' series)."""
+    """Compute the matrix V of the SE(3) exponential, ``t = V v`` (Rodrigues' series)."""
     theta = float(np.linalg.norm(w))
     K = skew(w)
     if theta < 1e-12:

@@ -600,7 +600,7 @@ class ScanAligner(Node):
 
 
 def _in_odom(scan: Optional[Tuple[np.ndarray, np.ndarray]]) -> Optional[np.ndarray]:
-    """A stored (T_odom_sensor, sensor-frame points) scan in the odom frame."""
+    """Transform a stored (T_odom_sensor, sensor-frame points) scan into the odom frame."""
     if scan is None:
         return None
     T_odom_sensor, points = scan
