@@ -85,7 +85,8 @@ class VoxelSampler(_Checked):
     voxel_size: float = field(default=0.0, metadata={
         'doc': 'voxel edge [m], scaled by schedule.scales; 0 = automatic', 'range': (0.0, None)})
     target_points: int = field(default=8000, metadata={
-        'doc': 'automatic voxel size: about this many occupied voxels', 'range': (10, None)})
+        'doc': 'automatic voxel size: about this many occupied voxels (raise for sparse '
+               'outdoor scans, e.g. 20000)', 'range': (10, None)})
 
     def __call__(self, points, normals=None, scale=1.0, resolution=0.0):
         return voxel_downsample(points, (self.voxel_size or resolution) * scale)
