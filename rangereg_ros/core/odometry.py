@@ -811,8 +811,8 @@ class KissIcpCrosscheck:
         cfg.data.max_range = float(max_range)
         cfg.data.min_range = float(min_range)
         cfg.data.deskew = bool(deskew)
-        if voxel_size:
-            cfg.mapping.voxel_size = float(voxel_size)
+        # kiss-icp's own default: voxel = max_range / 100 (its config otherwise keeps 1 m)
+        cfg.mapping.voxel_size = float(voxel_size) if voxel_size else float(max_range) / 100.0
         self._factory = lambda: KissICP(cfg)
         self.reset()
 

@@ -343,18 +343,26 @@ class ScanAligner(Node):
             self._last_scan = (res.T_odom_sensor, res.points)
             cc = None
             if n['crosscheck.kiss_icp']:
-                cc = self._run_crosscheck(res, data.times)
+                cc = self._run_crosscheck(res, data.points, data.times)
         self._publish(msg.header, frame, res, cc, time.perf_counter() - t_start)
 
-    def _run_crosscheck(self, res, times):
+    def _run_crosscheck(self, res, points, times):
+        """Run kiss-icp on the raw decoded scan (it filters ranges and deskews itself)."""
         n, p = self.configs.node, self.configs.pipeline
+        points = np.asarray(points, dtype=np.float64)
+        ok = np.isfinite(points).all(axis=1)
+        if times is not None:
+            times = np.asarray(times, dtype=np.float64).reshape(-1)
+            ok &= np.isfinite(times)
+            times = times[ok]
+        points = points[ok]
         try:
             if self._crosscheck is None:
                 self._crosscheck = KissIcpCrosscheck(
                     max_range=p.max_range, min_range=p.min_range,
                     voxel_size=n['crosscheck.voxel_size'] or None,
                     deskew=p.deskew and times is not None)
-            T, dt, _ = self._crosscheck.update(res.points, res.T_odom_sensor,
+            T, dt, _ = self._crosscheck.update(points, res.T_odom_sensor,
                                                times if p.deskew else None)
         except (ConfigError, RuntimeError, ValueError) as err:
             self._last_error = f'crosscheck: {err}'
