@@ -3,9 +3,10 @@
 # (apply_to: source) and the target's features are used as the map gives them. The constant-
 # velocity prior starts each scan close, so one level at the map's voxel edge suffices, with a
 # gate of one voxel edge (KISS-ICP, Vizzo et al. 2023, Sec. III-B, gates at 3 sigma of the
-# prior's error instead) and a 0.5 mm step tolerance. Measured against 1.5 and 2 edges, 1.5x
-# coarser source voxels and 1 mm / 0.1 mm tolerances on the simulated street/indoor sequences and
-# bench/node_throughput.py's scene: see bench/odometry.py and bench/node_throughput.py.
+# prior's error instead) and a 2 mm step tolerance (0.5 mm cost 10.4 instead of 5.8 iterations
+# per scan, 120 vs 94 ms, on bench/node_throughput.py's street canyon at the same error, and the
+# same drift on bench/odometry.py's sequences). Measured against 1.5 and 2 edges and 1.5x
+# coarser source voxels: see bench/odometry.py and bench/node_throughput.py.
 /**:
   ros__parameters:
     sampling:
@@ -26,7 +27,7 @@
       covariance_epsilon: 1.0e-3
     convergence:
       max_iterations: 30
-      translation_tol: 5.0e-4
+      translation_tol: 2.0e-3
       rotation_tol: 1.0e-4
     schedule:
       scales: [1.0]
