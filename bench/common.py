@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 import resource
 import time
@@ -12,10 +13,8 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 REPO = Path(__file__).resolve().parents[1]
-DATA = REPO.parent / 'shared' / 'data'
-if not DATA.is_dir():
-    from rangereg_ros.core.datasets import shared_data_dir
-    DATA = shared_data_dir(REPO)
+# the project's shared real data: $RANGEREG_DATA, else ../shared/data from the repo root
+DATA = Path(os.environ.get('RANGEREG_DATA') or REPO.parent / 'shared' / 'data')
 BUNNY = DATA / 'stanford_bunny_scans'
 CACHE = REPO / 'bench' / '.cache'
 BUNNY_SCANS = ['bun000', 'bun045', 'bun090', 'bun180', 'bun270', 'bun315', 'chin',
@@ -38,7 +37,7 @@ def read_points(path: Path) -> np.ndarray:
 
 def bunny():
     """Return (scans by name, T_world_scan by name) of the Stanford bunny."""
-    from rangereg_ros.core.datasets import read_bun_conf
+    from rangereg_ros.eval.datasets import read_bun_conf
     poses = read_bun_conf(BUNNY / 'bun.conf')
     return {n: read_points(BUNNY / f'{n}.ply') for n in BUNNY_SCANS}, poses
 

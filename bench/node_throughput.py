@@ -49,7 +49,7 @@ class Street:
 
     def pose(self, t: float) -> np.ndarray:
         """T_world_sensor at time t: 1 m/s forward with a gentle weave."""
-        from rangereg_ros.core.odometry import pose_from_xyzrpy
+        from rangereg_ros.core.geometry import pose_from_xyzrpy
         return pose_from_xyzrpy([1.0 * t, 0.5 * np.sin(0.2 * t), 1.73, 0.0, 0.0,
                                  0.1 * np.cos(0.2 * t)])
 
@@ -102,7 +102,8 @@ def offline(args, street: 'Street', n: int) -> None:
     from rangereg_ros.cli.odometry import node_configs
     from rangereg_ros.core.config import read_yaml_config
     from rangereg_ros.core.geometry import invert, transform_error
-    from rangereg_ros.core.odometry import KissIcpCrosscheck, ScanPipeline
+    from rangereg_ros.eval.crosscheck import KissIcpCrosscheck
+    from rangereg_ros.odometry import ScanPipeline
     from rangereg_ros.ros.scan_aligner import limit_blas_threads
     if not (os.environ.get('OPENBLAS_NUM_THREADS') or os.environ.get('OMP_NUM_THREADS')):
         import scipy.linalg  # noqa: F401 - load scipy's OpenBLAS too
@@ -190,7 +191,7 @@ def main() -> int:
     from sensor_msgs.msg import PointCloud2
     from std_msgs.msg import Header
     from rangereg_ros.core.geometry import invert, transform_error
-    from rangereg_ros.ros import conversions
+    from rangereg_ros import messages
 
     rclpy.init(args=[])   # our own argv (--set k:=v) is not ROS arguments
     node = rclpy.create_node('throughput_publisher', start_parameter_services=False)
@@ -198,9 +199,9 @@ def main() -> int:
     latencies, poses, diag, proc_ms = [], {}, {}, []
 
     def on_pose(msg: PoseStamped) -> None:
-        stamp = conversions.stamp_to_sec(msg.header.stamp)
+        stamp = messages.stamp_to_sec(msg.header.stamp)
         latencies.append(time.time() - stamp)
-        poses[round(stamp, 9)] = conversions.pose_to_matrix(msg.pose)
+        poses[round(stamp, 9)] = messages.pose_to_matrix(msg.pose)
 
     def on_diag(msg: DiagnosticArray) -> None:
         for st in msg.status:
@@ -240,7 +241,7 @@ def main() -> int:
         # publisher only stamps and sends, so the bench measures the node
         t = time.perf_counter()
         for i in range(n_total):
-            clouds.append(conversions.points_to_cloud(
+            clouds.append(messages.points_to_cloud(
                 street.scan(street.pose(i * period), args.points), Header(frame_id='lidar')))
         print(f'pre-generated {n_total} clouds in {time.perf_counter() - t:.1f} s')
     cpu = {}
@@ -248,7 +249,7 @@ def main() -> int:
     def publish_loop() -> None:
         t0 = time.monotonic()
         cpu['start'] = (time.process_time(), t0)
-        nxt = clouds[0] if clouds else conversions.points_to_cloud(
+        nxt = clouds[0] if clouds else messages.points_to_cloud(
             street.scan(street.pose(0.0), args.points), Header(frame_id='lidar'))
         for i in range(n_total):
             sim_t = i * period
@@ -257,8 +258,8 @@ def main() -> int:
             target = t0 + i * period
             while time.monotonic() < target:
                 time.sleep(max(0.0, min(0.002, target - time.monotonic())))
-            conversions.sec_to_stamp(time.time(), msg.header.stamp)
-            truth[round(conversions.stamp_to_sec(msg.header.stamp), 9)] = T
+            messages.sec_to_stamp(time.time(), msg.header.stamp)
+            truth[round(messages.stamp_to_sec(msg.header.stamp), 9)] = T
             pub.publish(msg)
             published[0] += 1
             if i % int(args.rate) == 0:
@@ -268,7 +269,7 @@ def main() -> int:
                     clouds[i] = None          # free what was sent
                     nxt = clouds[i + 1]
                 else:
-                    nxt = conversions.points_to_cloud(street.scan(
+                    nxt = messages.points_to_cloud(street.scan(
                         street.pose(sim_t + period), args.points), Header(frame_id='lidar'))
         cpu['end'] = (time.process_time(), time.monotonic())
         stop.set()

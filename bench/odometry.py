@@ -25,8 +25,8 @@ DATA = REPO.parent / 'shared' / 'data'
 
 from rangereg_ros.cli.odometry import InputScan, node_configs, run_pipeline  # noqa: E402
 from rangereg_ros.core.geometry import transform_error  # noqa: E402
-from rangereg_ros.core.simulate import make_sequence  # noqa: E402
-from rangereg_ros.core.trajectory import evaluate, Trajectory  # noqa: E402
+from rangereg_ros.sim.simulate import make_sequence  # noqa: E402
+from rangereg_ros.eval.trajectory import evaluate, Trajectory  # noqa: E402
 
 SEQUENCES = [('street', False), ('street', True), ('indoor', False), ('indoor', True)]
 

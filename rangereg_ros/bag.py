@@ -3,7 +3,7 @@ Bags in and out with the pure-Python ``rosbags`` library (no ``ros2 bag`` needed
 
 - :func:`read_scans` decodes PointCloud2 or LaserScan messages from a rosbag2 (sqlite3 or
   mcap) or a ROS 1 ``.bag`` with the duck-typed converters of
-  :mod:`rangereg_ros.ros.conversions` (the ones the node uses), so offline tools see exactly
+  :mod:`rangereg_ros.messages` (the ones the node uses), so offline tools see exactly
   what the node sees.
 - :func:`iter_raw` yields serialized ROS 2 (CDR) messages; ROS 1 messages are converted
   field by field to their ROS 2 definitions (``Header.seq`` is dropped).
@@ -182,12 +182,12 @@ def scan_topic(topics: Dict[str, str], topic: Optional[str], path='') -> Tuple[s
 
 
 def decode_scan(msg: Any, msgtype: str, with_times: bool = True):
-    """PointCloud2 / LaserScan (rclpy or rosbags message) -> conversions.CloudData."""
-    from rangereg_ros.ros import conversions
+    """PointCloud2 / LaserScan (rclpy or rosbags message) -> messages.CloudData."""
+    from rangereg_ros import messages
     if msgtype == LASERSCAN:
-        return conversions.scan_to_points(msg)
+        return messages.scan_to_points(msg)
     if msgtype == POINTCLOUD2:
-        return conversions.cloud_to_points(msg, with_times=with_times)
+        return messages.cloud_to_points(msg, with_times=with_times)
     raise BagError(f'unsupported message type {msgtype} (PointCloud2 or LaserScan)')
 
 
@@ -219,7 +219,7 @@ def read_scans(path, topic: Optional[str] = None, with_times: bool = True,
 
 def read_poses(path, topic: str = '/ground_truth') -> Tuple[np.ndarray, np.ndarray]:
     """Stamps (K,) and poses (K, 4, 4) of a PoseStamped / Odometry topic of a bag."""
-    from rangereg_ros.ros.conversions import pose_to_matrix, stamp_to_sec
+    from rangereg_ros.messages import pose_to_matrix, stamp_to_sec
     stamps, poses = [], []
     with _Bag(path) as bag:
         for conn, _, raw in bag.messages(bag.connections([topic])):
@@ -320,7 +320,7 @@ def laserscan_message(ts, stamp_s: float, frame_id: str, angle_min: float,
 
 
 def pose_message(ts, stamp_s: float, frame_id: str, T: np.ndarray):
-    from rangereg_ros.core.trajectory import matrix_to_quat
+    from rangereg_ros.core.geometry import matrix_to_quat
     q = matrix_to_quat(np.asarray(T)[None, :3, :3])[0]
     Point = ts.types['geometry_msgs/msg/Point']
     Quaternion = ts.types['geometry_msgs/msg/Quaternion']

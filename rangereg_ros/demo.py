@@ -59,7 +59,7 @@ class PoseRecorder:
         from geometry_msgs.msg import PoseStamped
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import QoSProfile, ReliabilityPolicy
-        from rangereg_ros.ros.conversions import pose_to_matrix, stamp_to_sec
+        from rangereg_ros.messages import pose_to_matrix, stamp_to_sec
         self._conv = (pose_to_matrix, stamp_to_sec)
         self.node = rclpy.create_node('rangereg_demo_recorder', context=context,
                                       start_parameter_services=False)
@@ -189,8 +189,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     from rangereg_ros.cli.evaluate import plot
     from rangereg_ros.cli.odometry import InputScan, node_configs, run_pipeline
     from rangereg_ros.cli.simulate import write_sequence
-    from rangereg_ros.core.simulate import make_sequence
-    from rangereg_ros.core.trajectory import evaluate, Trajectory, write_tum
+    from rangereg_ros.sim.simulate import make_sequence
+    from rangereg_ros.eval.trajectory import evaluate, Trajectory, write_tum
     from rangereg_ros.bag import read_scans
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

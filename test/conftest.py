@@ -4,13 +4,36 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+import subprocess
 
 import numpy as np
 import pytest
 
-from rangereg_ros.core.datasets import shared_data_dir
-
 REPO = Path(__file__).resolve().parents[1]
+
+
+def shared_data_dir(repo: Path) -> Path:
+    """
+    Locate the project's shared real data (``../shared/data`` from the repo root).
+
+    Looked up in order: ``$RANGEREG_DATA``; ``<repo>/../shared/data``; and, for a clone
+    made from a local checkout (``git clone ~/main /tmp/x``), the same path beside the
+    checkout it was cloned from. The first existing folder wins; otherwise the conventional
+    path is returned so that failures name it.
+    """
+    candidates = [Path(os.environ['RANGEREG_DATA'])] if os.environ.get('RANGEREG_DATA') else []
+    conventional = repo.parent / 'shared' / 'data'
+    candidates.append(conventional)
+    try:
+        url = subprocess.run(['git', '-C', str(repo), 'config', '--get', 'remote.origin.url'],
+                             capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        url = ''
+    if url and '://' not in url and not url.startswith('git@'):
+        candidates.append(Path(url).resolve().parent / 'shared' / 'data')
+    return next((c for c in candidates if c.is_dir()), conventional)
+
+
 DATA_DIR = shared_data_dir(REPO)
 CONFIG_DIR = REPO / 'config'
 

@@ -63,7 +63,7 @@ def test_ros1_raw_messages_become_ros2_cdr(tmp_path, rng):
     raws = [r for r in iter_raw(tmp_path / 'b.bag', ['/points'])]
     msg = deserialize_message(raws[0][3], PointCloud2)
     assert msg.width == 200 and msg.header.frame_id == 'lidar'
-    from rangereg_ros.ros.conversions import cloud_to_points
+    from rangereg_ros.messages import cloud_to_points
     assert np.array_equal(cloud_to_points(msg).points, truth[0][1].astype(np.float64))
 
 

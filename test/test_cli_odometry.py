@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from rangereg_ros.cli.main import main
 from rangereg_ros.cli.simulate import write_sequence
-from rangereg_ros.core.simulate import make_sequence
-from rangereg_ros.core.trajectory import evaluate, read_trajectory, read_tum
+from rangereg_ros.sim.simulate import make_sequence
+from rangereg_ros.eval.trajectory import evaluate, read_trajectory, read_tum
 
 
 @pytest.fixture(scope='module')

@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 from rangereg_ros.core.config import load_config
 from rangereg_ros.core.geometry import estimate_features, invert, transform_error
-from rangereg_ros.core.odometry import (LocalMapConfig, PipelineConfig, ScanPipeline,
-                                        VoxelMap)
-from rangereg_ros.core.simulate import make_sequence
+from rangereg_ros.odometry import LocalMapConfig, PipelineConfig, ScanPipeline, VoxelMap
+from rangereg_ros.sim.simulate import make_sequence
 from scipy.spatial import cKDTree
 
 

@@ -6,7 +6,7 @@ from scipy.spatial.transform import Rotation
 
 from conftest import assert_transform_close, DATA_DIR
 from rangereg_ros.core import io, load_config, Registration, RegistrationError
-from rangereg_ros.core.datasets import bunny_relative, read_bun_conf
+from rangereg_ros.eval.datasets import bunny_relative, read_bun_conf
 
 BUNNY = DATA_DIR / 'stanford_bunny_scans'
 OUTDOOR = DATA_DIR / 'koide3_gicp_outdoor_pair'

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from rangereg_ros.core.simulate import make_sequence, Scene, SENSORS, Simulator
+from rangereg_ros.sim.simulate import make_sequence, Scene, SENSORS, Simulator
 
 
 def _scene():

@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 from rangereg_ros.core.geometry import make_transform, so3_exp
-from rangereg_ros.core.trajectory import (associate, evaluate, kitti_drift, read_kitti,
+from rangereg_ros.eval.trajectory import (associate, evaluate, kitti_drift, read_kitti,
                                           read_trajectory, read_tum, Trajectory, umeyama,
                                           write_kitti, write_tum)
 from rangereg_ros.core.types import FileFormatError

@@ -8,9 +8,9 @@ import sys
 import numpy as np
 from rangereg_ros.bag import read_scans
 from rangereg_ros.cli.odometry import InputScan, node_configs, run_pipeline
-from rangereg_ros.core.odometry import NODE_DEFAULT_PRESET
+from rangereg_ros.odometry import NODE_DEFAULT_PRESET
 from rangereg_ros.cli.simulate import write_sequence
-from rangereg_ros.core.simulate import make_sequence
+from rangereg_ros.sim.simulate import make_sequence
 from rangereg_ros.demo import hermetic_env, play_into_node
 
 

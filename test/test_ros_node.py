@@ -13,9 +13,10 @@ from nav_msgs.msg import Odometry, Path
 import numpy as np
 import pytest
 from rangereg_ros.core.geometry import invert, transform_points
-from rangereg_ros.core.odometry import pose_from_xyzrpy, ScanPipeline
+from rangereg_ros.core.geometry import pose_from_xyzrpy
+from rangereg_ros.odometry import ScanPipeline
 from rangereg_ros.core.types import ConfigError
-from rangereg_ros.ros import conversions
+from rangereg_ros import messages
 from rangereg_ros.ros.scan_aligner import ScanAligner
 from rcl_interfaces.msg import ParameterType
 import rclpy
@@ -69,12 +70,12 @@ def room_scan(i, rng):
 
 def header(stamp_s, frame='lidar'):
     h = Header(frame_id=frame)
-    h.stamp = conversions.sec_to_stamp(stamp_s)
+    h.stamp = messages.sec_to_stamp(stamp_s)
     return h
 
 
 def cloud(points, stamp_s, frame='lidar'):
-    return conversions.points_to_cloud(points, header(stamp_s, frame))
+    return messages.points_to_cloud(points, header(stamp_s, frame))
 
 
 # --------------------------------------------------------------------------- harness
@@ -126,7 +127,7 @@ class Harness:
         n = len(self.got['pose'])
         self.feed(msg)
         self.spin_until(lambda: len(self.got['pose']) > n)
-        return conversions.pose_to_matrix(self.got['pose'][-1].pose)
+        return messages.pose_to_matrix(self.got['pose'][-1].pose)
 
     def call(self, name, timeout=30.0):
         client = self.probe.create_client(Trigger, f'{NS}/scan_aligner/{name}')
@@ -179,7 +180,7 @@ def test_outdoor_lidar_pair_pose_matches_ground_truth(make, reference):
     assert_transform_close(T1, T_gt, 0.05, 1.0)
     pose = h.got['pose'][-1]
     assert pose.header.frame_id == 'odom'
-    assert conversions.stamp_to_sec(pose.header.stamp) == pytest.approx(100.1)
+    assert messages.stamp_to_sec(pose.header.stamp) == pytest.approx(100.1)
     h.spin_until(lambda: len(h.got['residuals']) >= 2 and len(h.got['diagnostics']) >= 2
                  and len(h.got['residual']) >= 2 and len(h.got['path']) >= 2)
     reg = h.node.last_result.registration
@@ -187,7 +188,7 @@ def test_outdoor_lidar_pair_pose_matches_ground_truth(make, reference):
     res = h.got['residuals'][-1]
     assert [f.name for f in res.fields] == ['x', 'y', 'z', 'residual', 'weight']
     assert res.width == reg.num_correspondences >= 0.5 * reg.num_source_samples > 300
-    cols = conversions.cloud_fields(res, ['x', 'y', 'z', 'residual', 'weight'])
+    cols = messages.cloud_fields(res, ['x', 'y', 'z', 'residual', 'weight'])
     np.testing.assert_allclose(np.sqrt(np.mean(cols['residual'].astype(float) ** 2)),
                                reg.rmse, rtol=1e-4)
     assert np.all(cols['weight'] >= 0)
@@ -390,7 +391,7 @@ def test_bad_input_is_dropped_and_the_next_scan_aligns_as_if_it_never_came(make,
     T = h.feed_pose(cloud(scans[1], 10.1))
     # the same pipeline fed only the good scans gives the identical pose
     # (the float32 points the messages carry)
-    f32 = [conversions.cloud_to_points(cloud(s, 0.0)).points for s in scans]
+    f32 = [messages.cloud_to_points(cloud(s, 0.0)).points for s in scans]
     ref = ScanPipeline(h.node.configs.registration, h.node.configs.pipeline)
     ref.process(f32[0], 10.0)
     np.testing.assert_allclose(T, ref.process(f32[1], 10.1).T_odom_sensor, atol=1e-9)
@@ -454,8 +455,8 @@ def test_scans_arriving_faster_than_aligned_are_skipped_newest_first(make, rng):
     s = h.node.stats
     assert s['skipped'] >= 1 and s['processed'] + s['skipped'] == 6
     # the newest scan is never the one skipped
-    assert conversions.stamp_to_sec(h.got['pose'][-1].header.stamp) == pytest.approx(5.5)
-    assert_transform_close(conversions.pose_to_matrix(h.got['pose'][-1].pose),
+    assert messages.stamp_to_sec(h.got['pose'][-1].header.stamp) == pytest.approx(5.5)
+    assert_transform_close(messages.pose_to_matrix(h.got['pose'][-1].pose),
                            invert(sensor_pose(0)) @ sensor_pose(1.5), 0.01, 0.1)
 
 
@@ -463,13 +464,13 @@ def test_use_sim_time_follows_clock(make, rng):
     h = make(FAST + [Parameter('use_sim_time', value=True)])
     clock_pub = h.probe.create_publisher(Clock, '/clock', 10)
     msg = Clock()
-    msg.clock = conversions.sec_to_stamp(4242.5)
+    msg.clock = messages.sec_to_stamp(4242.5)
     h.spin_until(lambda: clock_pub.get_subscription_count() > 0)
     clock_pub.publish(msg)
     h.spin_until(lambda: h.node.get_clock().now().nanoseconds == 4242_500_000_000)
     h.feed_pose(cloud(room_scan(0, rng), 4242.4))
     h.spin_until(lambda: h.got['diagnostics'])
-    assert conversions.stamp_to_sec(h.got['diagnostics'][-1].header.stamp) == 4242.5
+    assert messages.stamp_to_sec(h.got['diagnostics'][-1].header.stamp) == 4242.5
 
 
 def laser_scan(i, stamp):
@@ -520,7 +521,7 @@ def test_wheel_odometry_guess_replaces_the_motion_prior(make, rng):
     h.spin_until(lambda: pub.get_subscription_count() > 0)
     for i, stamp in ((0, 1.0), (6, 1.1)):
         od = Odometry(header=header(stamp, 'odom'))
-        od.pose.pose = conversions.matrix_to_pose(sensor_pose(i))
+        od.pose.pose = messages.matrix_to_pose(sensor_pose(i))
         pub.publish(od)
         h.spin_until(lambda: h.node._odom_buf and h.node._odom_buf[-1][0] == stamp)
         T = h.feed_pose(cloud(room_scan(i, rng), stamp))
@@ -537,7 +538,7 @@ def test_kiss_icp_crosscheck_publishes_pose_and_deviation(make, rng):
         h.feed_pose(cloud(room_scan(i, rng), 3.0 + 0.1 * i))
     h.spin_until(lambda: len(h.got['cc_dev']) == 4 and len(h.got['cc_pose']) == 4)
     assert all(m.data < 0.05 for m in h.got['cc_dev'])
-    T_kiss = conversions.pose_to_matrix(h.got['cc_pose'][-1].pose)
+    T_kiss = messages.pose_to_matrix(h.got['cc_pose'][-1].pose)
     assert_transform_close(T_kiss, invert(sensor_pose(0)) @ sensor_pose(3), 0.05, 0.5)
     values = {kv.key for kv in h.got['diagnostics'][-1].status[0].values}
     assert 'crosscheck_deviation_m' in values

@@ -14,7 +14,7 @@ from conftest import assert_transform_close, DATA_DIR, REPO
 from geometry_msgs.msg import PoseStamped
 import numpy as np
 import pytest
-from rangereg_ros.ros import conversions
+from rangereg_ros import messages
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import PointCloud2
@@ -94,16 +94,16 @@ def test_executable_tracks_the_outdoor_pair_across_processes(installed, tmp_path
                           and node.count_publishers('/proc_test/aligner_proc/pose') > 0, 30.0)
         for i, name in enumerate(('251370668.pcd', '251371071.pcd')):
             h = Header(frame_id='velodyne')
-            h.stamp = conversions.sec_to_stamp(50.0 + 0.1 * i)
-            msg = conversions.points_to_cloud(read_pcd(OUTDOOR / name), h)
+            h.stamp = messages.sec_to_stamp(50.0 + 0.1 * i)
+            msg = messages.points_to_cloud(read_pcd(OUTDOOR / name), h)
             for _ in range(5):   # best effort: the first may race discovery; resend (same stamp)
                 pub.publish(msg)
                 if spin_until(lambda: len(poses) > i, 3.0):
                     break
             assert len(poses) == i + 1, f'no pose for scan {i}'
-        assert conversions.stamp_to_sec(poses[1].header.stamp) == pytest.approx(50.1)
+        assert messages.stamp_to_sec(poses[1].header.stamp) == pytest.approx(50.1)
         assert poses[1].header.frame_id == 'odom'
-        assert_transform_close(conversions.pose_to_matrix(poses[1].pose), T_gt, 0.05, 1.0)
+        assert_transform_close(messages.pose_to_matrix(poses[1].pose), T_gt, 0.05, 1.0)
     finally:
         executor.shutdown()
         node.destroy_node()

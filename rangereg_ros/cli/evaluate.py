@@ -7,7 +7,7 @@ import json
 import math
 from pathlib import Path
 
-from rangereg_ros.core.trajectory import Evaluation, evaluate, read_trajectory
+from rangereg_ros.eval.trajectory import Evaluation, evaluate, read_trajectory
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:

@@ -4,7 +4,7 @@
 The configuration is built exactly as the ``scan_aligner`` node builds it from its parameters
 (:class:`rangereg_ros.ros.parameters.ParameterSchema`: preset, then ``--set`` overrides with
 the node's dotted names), and every scan goes through the same
-:class:`rangereg_ros.core.odometry.ScanPipeline`, decoded by the same converters. With
+:class:`rangereg_ros.odometry.ScanPipeline`, decoded by the same converters. With
 ``--crosscheck`` kiss-icp (Vizzo et al., RA-L 2023) runs on the same decoded scans; its
 trajectory is written beside ours with the per-scan deviation.
 """
@@ -63,7 +63,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         'KITTI .bin, XYZ), as fast as it goes, and write the trajectory.')
     p.add_argument('input', metavar='INPUT', help='bag (rosbag2 folder or .bag) or scan folder')
     p.add_argument('--topic', help='scan topic in the bag (default: the only scan topic)')
-    from rangereg_ros.core.odometry import NODE_DEFAULT_PRESET
+    from rangereg_ros.odometry import NODE_DEFAULT_PRESET
     p.add_argument('--config', default=NODE_DEFAULT_PRESET, metavar='PRESET_OR_YAML',
                    help='preset name or YAML file, as the node\'s preset parameter '
                    f'(default: {NODE_DEFAULT_PRESET}, as the node)')
@@ -109,7 +109,7 @@ def parse_sets(items: Iterable[str]) -> Dict[str, Any]:
 def node_configs(preset: Optional[str] = None, overrides: Optional[Dict[str, Any]] = None):
     """Build the ``Configs`` the scan_aligner node builds for ``preset`` and ``overrides``."""
     from rangereg_ros.ros.parameters import ParameterSchema
-    from rangereg_ros.core.odometry import NODE_DEFAULT_PRESET
+    from rangereg_ros.odometry import NODE_DEFAULT_PRESET
     from rangereg_ros.ros.scan_aligner import NODE_SPECS
     schema = ParameterSchema(preset or NODE_DEFAULT_PRESET, NODE_SPECS)
     values = schema.defaults()
@@ -196,7 +196,8 @@ def run_pipeline(scans: Iterable[InputScan], configs, crosscheck: bool = False,
                  = None, on_skip: Callable[[str], None] = _warn, limit: int = 0,
                  kiss_voxel: Optional[float] = None) -> OdometryRun:
     """Process scans with the node's ScanPipeline (and kiss-icp); returns the trajectories."""
-    from rangereg_ros.core.odometry import KissIcpCrosscheck, ScanPipeline
+    from rangereg_ros.eval.crosscheck import KissIcpCrosscheck
+    from rangereg_ros.odometry import ScanPipeline
     pipe = ScanPipeline(configs.registration, configs.pipeline)
     p = configs.pipeline
     out = OdometryRun()
@@ -272,7 +273,7 @@ def sibling(out: Path, tag: str, ext: str) -> Path:
 
 
 def run(args) -> int:
-    from rangereg_ros.core.trajectory import (deviation, evaluate, read_trajectory, Trajectory,
+    from rangereg_ros.eval.trajectory import (deviation, evaluate, read_trajectory, Trajectory,
                                               write_trajectory)
     configs = node_configs(args.config, parse_sets(args.set))
     if args.limit < 0:
@@ -327,7 +328,7 @@ def run(args) -> int:
 
 
 def _ground_truth(args):
-    from rangereg_ros.core.trajectory import read_trajectory, Trajectory
+    from rangereg_ros.eval.trajectory import read_trajectory, Trajectory
     if args.gt:
         return read_trajectory(args.gt)
     from rangereg_ros.bag import bag_topics, is_bag, read_poses

@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from rangereg_ros.core.simulate import make_sequence, SCENES, SENSORS, Sequence, SimScan
+from rangereg_ros.sim.simulate import make_sequence, SCENES, SENSORS, Sequence, SimScan
 
 WORLD_FRAME = 'world'
 
@@ -78,7 +78,7 @@ def write_sequence(out, seq: Sequence, storage: str = 'sqlite3', tum=None,
                    progress=None) -> Path:
     """Write a simulated sequence to a bag folder ``out`` and its TUM file; returns its path."""
     from rangereg_ros.bag import typestore, write_bag
-    from rangereg_ros.core.trajectory import write_tum
+    from rangereg_ros.eval.trajectory import write_tum
     out = Path(out)
     if out.exists():
         raise FileExistsError(17, 'File exists (choose a new output path)', str(out))

@@ -6,6 +6,7 @@ from typing import Optional, Tuple
 
 import numpy as np
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from .types import FloatArray, Normals, Points, Transform
 
@@ -40,8 +41,14 @@ def make_transform(R: FloatArray, t: FloatArray) -> Transform:
 
 
 def invert(T: Transform) -> Transform:
-    R = T[:3, :3]
-    return make_transform(R.T, -R.T @ T[:3, 3])
+    """Inverse of a rigid transform, or of a stack of them (..., 4, 4)."""
+    T = np.asarray(T, dtype=np.float64)
+    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
+    out = np.zeros(T.shape)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -np.einsum('...ij,...j->...i', Rt, T[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
 
 
 def orthonormalize(T: Transform, tol: float = 1e-2, name: str = 'T') -> Transform:
@@ -64,6 +71,25 @@ def orthonormalize(T: Transform, tol: float = 1e-2, name: str = 'T') -> Transfor
     out = T.copy()
     out[:3, :3] = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
     return out
+
+
+def pose_from_xyzrpy(values) -> Transform:
+    """4x4 pose from x y z [m] roll pitch yaw [rad] (REP 103: extrinsic x-y-z, R = Rz Ry Rx)."""
+    x, y, z, roll, pitch, yaw = (float(v) for v in values)
+    return make_transform(Rotation.from_euler('xyz', [roll, pitch, yaw]).as_matrix(),
+                          np.array([x, y, z]))
+
+
+def quat_to_matrix(q) -> FloatArray:
+    """(K, 4) quaternions (x, y, z, w; the TUM and geometry_msgs order) -> (K, 3, 3)."""
+    return Rotation.from_quat(np.asarray(q, dtype=float).reshape(-1, 4)).as_matrix()
+
+
+def matrix_to_quat(R) -> FloatArray:
+    """(K, 3, 3) rotation matrices -> (K, 4) quaternions (x, y, z, w) with w >= 0."""
+    q = Rotation.from_matrix(np.asarray(R, dtype=float).reshape(-1, 3, 3)).as_quat()
+    q[q[:, 3] < 0] *= -1
+    return q
 
 
 def skew(v: FloatArray) -> FloatArray:
@@ -273,65 +299,3 @@ def regularized_covariances(features: LocalFeatures, epsilon: float) -> FloatArr
     # V diag(eps, 1, 1) V^T = I - (1 - eps) n n^T for the unit normal n = v_0.
     n = features.normals
     return np.eye(3)[None] - (1.0 - epsilon) * n[:, :, None] * n[:, None, :]
-
-
-def _voxel_keys(points: Points, voxel_size: float) -> np.ndarray:
-    """One int64 key per point naming its voxel (linear index, exact)."""
-    keys = np.floor(points * (1.0 / voxel_size)).astype(np.int64)
-    keys -= keys.min(axis=0)
-    ext = keys.max(axis=0) + 1
-    if float(ext[0]) * float(ext[1]) * float(ext[2]) < 2.0**62:
-        return keys[:, 0] + ext[0] * (keys[:, 1] + ext[1] * keys[:, 2])
-    return np.unique(keys, axis=0, return_inverse=True)[1].reshape(-1)
-
-
-def voxel_downsample(points: Points, voxel_size: float) -> np.ndarray:
-    """Return indices of one point per voxel: the point nearest its voxel's centroid (sorted)."""
-    n = points.shape[0]
-    if voxel_size <= 0 or n == 0:
-        return np.arange(n)
-    lin = _voxel_keys(points, voxel_size)
-    order = np.argsort(lin)
-    sl = lin[order]
-    starts = np.flatnonzero(np.r_[True, sl[1:] != sl[:-1]])
-    counts = np.diff(np.r_[starts, n])
-    sp = points[order]
-    centroids = np.add.reduceat(sp, starts, axis=0) / counts[:, None]
-    diff = sp - np.repeat(centroids, counts, axis=0)
-    d2 = np.einsum('ij,ij->i', diff, diff)
-    # the first point of each voxel attaining its minimum distance to the centroid
-    best = np.repeat(np.minimum.reduceat(d2, starts), counts)
-    hit = np.flatnonzero(d2 <= best)
-    first = hit[np.r_[True, np.searchsorted(starts, hit[1:], 'right')
-                      != np.searchsorted(starts, hit[:-1], 'right')]]
-    return np.sort(order[first])
-
-
-def voxel_count(points: Points, voxel_size: float) -> int:
-    """Count the occupied voxels of edge ``voxel_size``."""
-    return int(np.unique(_voxel_keys(points, voxel_size)).shape[0])
-
-
-def voxel_size_for_count(points: Points, target: int) -> float:
-    """
-    Voxel edge giving about ``target`` occupied voxels.
-
-    Samples of a surface occupy ``N(v) ~ A / v^2`` voxels, so two secant steps on
-    ``log N`` against ``log v`` from a bounding-box guess land close to the target.
-    """
-    n = points.shape[0]
-    if n <= target or n < 2:
-        return 0.0
-    ext = points.max(axis=0) - points.min(axis=0)
-    v = max(float(np.linalg.norm(ext)) / np.sqrt(target), 1e-9)
-    slope = -2.0
-    c = voxel_count(points, v)
-    for _ in range(4):
-        if abs(np.log(c / target)) < 0.1:
-            break
-        v_new = v * np.exp(np.log(target / c) / slope)
-        c_new = voxel_count(points, v_new)
-        if c_new != c and v_new != v:
-            slope = float(np.clip(np.log(c_new / c) / np.log(v_new / v), -3.0, -0.5))
-        v, c = v_new, c_new
-    return v

@@ -19,12 +19,13 @@ from scipy.spatial import cKDTree
 from .config import load_config, RegistrationConfig
 from .geometry import (estimate_features, LocalFeatures, orthonormalize, project_planar,
                        regularized_covariances, rotate_vectors, rotation_angle,
-                       transform_points, voxel_size_for_count)
+                       transform_points)
 from .matching import PreparedTarget
 from .metrics import METRICS, PLANAR_IDX
 from .rejection import RejectionContext
 from .solvers import SOLVERS
 from .types import as_points, Correspondences, FloatArray, RegistrationError, Transform
+from .voxel import voxel_size_for_count
 
 
 @dataclass(frozen=True)

@@ -19,14 +19,14 @@ import os
 from pathlib import Path
 import re
 import struct
-from typing import Dict, List, Optional, Tuple, Union
+from typing import Any, Dict, List, Optional, Tuple, Union
 import warnings
 
 import numpy as np
 
 from . import _lzf
 from .models import is_primitive_spec, Model, parse_primitive_spec, PointSet, TriangleMesh
-from .types import FileFormatError
+from .types import ConfigError, FileFormatError
 
 PathLike = Union[str, os.PathLike]
 
@@ -983,3 +983,25 @@ def _per_point(value, n: int, name: str, width: Optional[int] = None) -> np.ndar
         want = f'({n},)' if width is None else f'({n}, {width})'
         raise ValueError(f'Expected `{name}` to have shape {want} or ({n}, k), got {v.shape}')
     return v
+
+
+def load_model(path: str) -> Any:
+    """Read a model file with the core reader; clear errors for a missing or bad path."""
+    if not path:
+        raise ConfigError('reference is model but model_path is empty')
+    p = Path(path).expanduser()
+    if not p.is_file():
+        raise ConfigError(f'model_path {path!r} does not exist or is not a file')
+    return read_model(str(p))
+
+
+def model_points(model: Any) -> np.ndarray:
+    """Vertices or points of a model (ndarray, or an object with ``points``/``vertices``)."""
+    if model is None:
+        return np.zeros((0, 3))
+    if isinstance(model, np.ndarray):
+        return np.asarray(model, dtype=float)
+    for name in ('points', 'vertices'):
+        if hasattr(model, name):
+            return np.asarray(getattr(model, name), dtype=float)
+    raise TypeError(f'cannot take points from a {type(model).__name__}')

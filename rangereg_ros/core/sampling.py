@@ -12,7 +12,7 @@ from typing import Optional, Protocol
 
 import numpy as np
 
-from .geometry import voxel_downsample
+from .voxel import voxel_downsample
 from .registry import check_range, Registry
 from .types import IntArray, Normals, Points
 

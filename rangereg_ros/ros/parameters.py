@@ -2,7 +2,7 @@
 ROS parameters generated from the core schemas, with the same dotted names.
 
 Every key of :class:`~rangereg_ros.core.config.RegistrationConfig`,
-:class:`~rangereg_ros.core.odometry.PipelineConfig` and (when the nonrigid module is present)
+:class:`~rangereg_ros.odometry.PipelineConfig` and (when the nonrigid module is present)
 ``MotionConfig`` is declared with an explicit type (so an empty list is a ``string_array``,
 never a byte array), its description and its range. The ``preset`` parameter selects a shipped
 preset whose values become the declared defaults, so parameters given explicitly (``-p``, a
@@ -21,7 +21,7 @@ from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
 from rangereg_ros.core.config import (config_dirs, DEFAULT_PRESET, default_config, ParamSpec,
                                       preset_names, read_yaml_config, RegistrationConfig,
                                       split_core_keys, unflatten)
-from rangereg_ros.core.odometry import pipeline_keys, PipelineConfig
+from rangereg_ros.odometry.config import pipeline_keys, PipelineConfig
 from rangereg_ros.core.types import ConfigError
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor

@@ -1,7 +1,7 @@
 """
 The ``scan_aligner`` node: range scans in, sensor pose, odometry and residuals out.
 
-A thin rclpy layer over :class:`rangereg_ros.core.odometry.ScanPipeline` (the same code path
+A thin rclpy layer over :class:`rangereg_ros.odometry.ScanPipeline` (the same code path
 as ``rangereg odometry``). Interface (relative names, remappable):
 
 - in: ``points`` (sensor_msgs/PointCloud2) or, with ``input: laser_scan``, ``scan``
@@ -37,11 +37,11 @@ from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry, Path
 import numpy as np
 from rangereg_ros.core.config import ParamSpec
-from rangereg_ros.core.odometry import (guess_from_increment, KissIcpCrosscheck,
-                                        NODE_DEFAULT_PRESET,
-                                        pose_from_xyzrpy, ScanPipeline, se3_log)
+from rangereg_ros.core.geometry import pose_from_xyzrpy, se3_log
+from rangereg_ros.eval.crosscheck import KissIcpCrosscheck
+from rangereg_ros.odometry import guess_from_increment, NODE_DEFAULT_PRESET, ScanPipeline
 from rangereg_ros.core.types import ConfigError, RegistrationError
-from rangereg_ros.ros import conversions
+from rangereg_ros import messages
 from rangereg_ros.ros.parameters import (Configs, current_values, declare_all, declare_preset,
                                          ParameterSchema)
 from rcl_interfaces.msg import SetParametersResult
@@ -199,7 +199,7 @@ class ScanAligner(Node):
             if self._candidate.pipeline.reference == 'model' and (
                     self._candidate.pipeline.model_path != self.configs.pipeline.model_path
                     or self.configs.pipeline.reference != 'model'):
-                from rangereg_ros.core.odometry import load_model
+                from rangereg_ros.core.io import load_model
                 self._candidate_model = load_model(self._candidate.pipeline.model_path)
             else:
                 self._candidate_model = None
@@ -272,17 +272,17 @@ class ScanAligner(Node):
         self._last_error = reason
         self.get_logger().warning(f'scan dropped: {reason}', throttle_duration_sec=5.0)
 
-    def _decode(self, msg) -> conversions.CloudData:
+    def _decode(self, msg) -> messages.CloudData:
         if isinstance(msg, LaserScan):
-            return conversions.scan_to_points(msg)
-        return conversions.cloud_to_points(msg, with_times=self.configs.pipeline.deskew)
+            return messages.scan_to_points(msg)
+        return messages.cloud_to_points(msg, with_times=self.configs.pipeline.deskew)
 
     def _on_odom(self, msg: Odometry) -> None:
         try:
-            T = conversions.pose_to_matrix(msg.pose.pose)
+            T = messages.pose_to_matrix(msg.pose.pose)
         except ValueError:
             return
-        self._odom_buf.append((conversions.stamp_to_sec(msg.header.stamp), T))
+        self._odom_buf.append((messages.stamp_to_sec(msg.header.stamp), T))
 
     def _odom_at(self, stamp: float):
         """Latest wheel-odometry pose at or before ``stamp`` (within max_age)."""
@@ -377,7 +377,7 @@ class ScanAligner(Node):
         ps = PoseStamped()
         ps.header.stamp = in_header.stamp
         ps.header.frame_id = odom_frame
-        conversions.matrix_to_pose(res.T_odom_sensor, ps.pose)
+        messages.matrix_to_pose(res.T_odom_sensor, ps.pose)
         self._pose_pub.publish(ps)
         od = Odometry()
         od.header = ps.header
@@ -385,7 +385,7 @@ class ScanAligner(Node):
         od.pose.pose = ps.pose
         reg = res.registration
         if reg is not None:
-            od.pose.covariance = conversions.covariance_to_ros(reg.covariance)
+            od.pose.covariance = messages.covariance_to_ros(reg.covariance)
         if self.pipeline.delta_dt > 0 and not res.first:
             xi = se3_log(self.pipeline.delta) / self.pipeline.delta_dt
             (od.twist.twist.angular.x, od.twist.twist.angular.y,
@@ -410,12 +410,12 @@ class ScanAligner(Node):
             hdr = type(in_header)()
             hdr.stamp = in_header.stamp
             hdr.frame_id = odom_frame
-            self._res_pub.publish(conversions.points_to_cloud(
+            self._res_pub.publish(messages.points_to_cloud(
                 rc[:, :3], hdr, residual=rc[:, 3], weight=rc[:, 4]))
         if cc is not None:
             cps = PoseStamped()
             cps.header = ps.header
-            conversions.matrix_to_pose(cc[0], cps.pose)
+            messages.matrix_to_pose(cc[0], cps.pose)
             self._cc_pose_pub.publish(cps)
             self._cc_dev_pub.publish(Float64(data=float(cc[1])))
         self._last_elapsed = elapsed
@@ -565,7 +565,7 @@ class ScanAligner(Node):
     def _publish_motion(self, result, stamp) -> None:
         frame = self.configs.node['odom_frame']
         fields = result.fields()
-        cloud = conversions.make_cloud(fields)
+        cloud = messages.make_cloud(fields)
         cloud.header.stamp = stamp
         cloud.header.frame_id = frame
         self._field_pub.publish(cloud)

@@ -8,7 +8,7 @@ from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Pose
 import numpy as np
 import pytest
-from rangereg_ros.ros import conversions
+from rangereg_ros import messages
 from rosbags.typesys import get_typestore, Stores
 from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import LaserScan, PointCloud2, PointField
@@ -82,11 +82,11 @@ def test_padded_reordered_fields_with_intensity(xyz, flavour):
     fmt = {'intensity': 'f4', 'x': 'f4', 'y': 'f4', 'z': 'f4'}
     msg = build_cloud(cols, fmt, offsets={'intensity': 0, 'x': 8, 'y': 12, 'z': 16},
                       point_step=24, width=16, height=4, row_pad=12, flavour=flavour)
-    out = conversions.cloud_to_points(msg)
+    out = messages.cloud_to_points(msg)
     np.testing.assert_array_equal(out.points, xyz.astype(np.float32).astype(np.float64))
     assert out.frame_id == 'lidar' and out.stamp_s == pytest.approx(12 + 5e-9)
     assert out.times is None and out.num_raw == 64
-    inten = conversions.cloud_fields(msg, ['intensity'])['intensity']
+    inten = messages.cloud_fields(msg, ['intensity'])['intensity']
     np.testing.assert_array_equal(inten, np.arange(64.0))
 
 
@@ -97,7 +97,7 @@ def test_big_endian_and_every_coordinate_type(rng, code, flavour):
     cols = {'x': vals[:, 0], 'y': vals[:, 1], 'z': vals[:, 2]}
     msg = build_cloud(cols, {'x': code, 'y': code, 'z': code}, bigendian=True,
                       flavour=flavour)
-    np.testing.assert_array_equal(conversions.cloud_to_points(msg).points, vals)
+    np.testing.assert_array_equal(messages.cloud_to_points(msg).points, vals)
 
 
 def test_organized_cloud_with_nans_keeps_row_major_order(xyz):
@@ -106,7 +106,7 @@ def test_organized_cloud_with_nans_keeps_row_major_order(xyz):
     pts[50, 2] = np.inf
     cols = {'x': pts[:, 0], 'y': pts[:, 1], 'z': pts[:, 2]}
     msg = build_cloud(cols, {'x': 'f8', 'y': 'f8', 'z': 'f8'}, width=8, height=8, row_pad=5)
-    out = conversions.cloud_to_points(msg)
+    out = messages.cloud_to_points(msg)
     keep = np.isfinite(pts).all(axis=1)
     assert out.points.shape == (60, 3) and out.num_raw == 64
     np.testing.assert_array_equal(out.points, pts[keep])
@@ -117,7 +117,7 @@ def test_field_with_count_greater_than_one(xyz):
     cols = {'x': np.column_stack([xyz[:, 0], np.ones(64), np.ones(64)]), 'y': xyz[:, 1],
             'z': xyz[:, 2]}
     msg = build_cloud(cols, {'x': 'f4', 'y': 'f4', 'z': 'f4'}, counts={'x': 3})
-    np.testing.assert_allclose(conversions.cloud_to_points(msg).points, xyz, atol=1e-5)
+    np.testing.assert_allclose(messages.cloud_to_points(msg).points, xyz, atol=1e-5)
 
 
 @pytest.mark.parametrize('name,code,values,expect', [
@@ -129,33 +129,33 @@ def test_per_point_time_fields_become_seconds_after_the_stamp(xyz, name, code, v
                                                               expect):
     cols = {'x': xyz[:, 0], 'y': xyz[:, 1], 'z': xyz[:, 2], name: values}
     msg = build_cloud(cols, {'x': 'f4', 'y': 'f4', 'z': 'f4', name: code}, stamp=(12, 0))
-    out = conversions.cloud_to_points(msg)
+    out = messages.cloud_to_points(msg)
     assert out.time_field == name
     np.testing.assert_allclose(out.times, expect, atol=1e-6)
-    assert conversions.cloud_to_points(msg, with_times=False).times is None
+    assert messages.cloud_to_points(msg, with_times=False).times is None
 
 
 def test_nan_rows_drop_their_times_too(xyz):
     pts = xyz.copy()
     pts[5] = np.nan
     cols = {'x': pts[:, 0], 'y': pts[:, 1], 'z': pts[:, 2], 't': np.arange(64)}
-    out = conversions.cloud_to_points(build_cloud(cols, {'x': 'f4', 'y': 'f4', 'z': 'f4',
-                                                         't': 'u4'}))
+    out = messages.cloud_to_points(build_cloud(cols, {'x': 'f4', 'y': 'f4', 'z': 'f4',
+                                                      't': 'u4'}))
     assert out.times.shape == (63,) and 5e-9 not in out.times
 
 
 def test_make_cloud_round_trip_and_dense_flag(rng):
     pts = rng.normal(size=(100, 3))
     res = rng.uniform(0, 1, 100)
-    msg = conversions.points_to_cloud(pts, Header(frame_id='odom'), residual=res,
-                                      weight=np.ones(100))
+    msg = messages.points_to_cloud(pts, Header(frame_id='odom'), residual=res,
+                                   weight=np.ones(100))
     assert [f.name for f in msg.fields] == ['x', 'y', 'z', 'residual', 'weight']
     assert msg.point_step == 20 and msg.row_step == 2000 and msg.is_dense
-    cols = conversions.cloud_fields(msg, ['x', 'y', 'z', 'residual', 'weight'])
+    cols = messages.cloud_fields(msg, ['x', 'y', 'z', 'residual', 'weight'])
     np.testing.assert_allclose(cols['residual'], res, rtol=1e-6)
-    np.testing.assert_allclose(conversions.cloud_to_points(msg).points, pts, rtol=1e-6)
-    empty = conversions.points_to_cloud(np.zeros((0, 3)))
-    assert empty.width == 0 and conversions.cloud_to_points(empty).points.shape == (0, 3)
+    np.testing.assert_allclose(messages.cloud_to_points(msg).points, pts, rtol=1e-6)
+    empty = messages.points_to_cloud(np.zeros((0, 3)))
+    assert empty.width == 0 and messages.cloud_to_points(empty).points.shape == (0, 3)
 
 
 def _good(xyz):
@@ -180,13 +180,13 @@ def test_malformed_clouds_raise_value_errors_naming_the_problem(xyz, mutate, mat
     msg = _good(xyz)
     mutate(msg)
     with pytest.raises(ValueError, match=match):
-        conversions.cloud_to_points(msg)
+        messages.cloud_to_points(msg)
 
 
 def test_unknown_datatype_in_an_unused_field_is_ignored(xyz):
     msg = _good(xyz)
     msg.fields.append(PointField(name='ring', offset=0, datatype=99, count=1))
-    assert conversions.cloud_to_points(msg).points.shape == (64, 3)
+    assert messages.cloud_to_points(msg).points.shape == (64, 3)
 
 
 def test_laser_scan_to_points_filters_invalid_beams():
@@ -196,7 +196,7 @@ def test_laser_scan_to_points_filters_invalid_beams():
     msg.range_min, msg.range_max = 0.1, 10.0
     msg.time_increment = 0.001
     msg.ranges = [1.0, float('inf'), 2.0, float('nan'), 20.0, 0.05, 3.0]
-    out = conversions.scan_to_points(msg)
+    out = messages.scan_to_points(msg)
     angles = -math.pi / 2 + math.pi / 4 * np.array([0, 2, 6])
     r = np.array([1.0, 2.0, 3.0])
     np.testing.assert_allclose(out.points, np.column_stack([r * np.cos(angles),
@@ -205,31 +205,31 @@ def test_laser_scan_to_points_filters_invalid_beams():
     np.testing.assert_allclose(out.times, [0.0, 0.002, 0.006])
     msg.angle_increment = 0.0
     with pytest.raises(ValueError, match='angle_increment is 0'):
-        conversions.scan_to_points(msg)
+        messages.scan_to_points(msg)
 
 
 def test_pose_round_trip_and_bad_quaternion(rng):
     T = np.eye(4)
     T[:3, :3] = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
     T[:3, 3] = rng.normal(size=3)
-    pose = conversions.matrix_to_pose(T)
+    pose = messages.matrix_to_pose(T)
     assert isinstance(pose, Pose)
-    np.testing.assert_allclose(conversions.pose_to_matrix(pose), T, atol=1e-12)
+    np.testing.assert_allclose(messages.pose_to_matrix(pose), T, atol=1e-12)
     pose.orientation.w = pose.orientation.x = pose.orientation.y = pose.orientation.z = 0.0
     with pytest.raises(ValueError, match='not a valid quaternion'):
-        conversions.pose_to_matrix(pose)
+        messages.pose_to_matrix(pose)
 
 
 def test_covariance_is_reordered_translation_first():
     cov = np.diag([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])   # core: rx ry rz tx ty tz
     cov[0, 3] = cov[3, 0] = 0.5
-    ros = np.array(conversions.covariance_to_ros(cov)).reshape(6, 6)
+    ros = np.array(messages.covariance_to_ros(cov)).reshape(6, 6)
     np.testing.assert_array_equal(np.diag(ros), [4.0, 5.0, 6.0, 1.0, 2.0, 3.0])
     assert ros[0, 3] == 0.5 and ros[3, 0] == 0.5
-    assert conversions.covariance_to_ros(None) == [0.0] * 36
+    assert messages.covariance_to_ros(None) == [0.0] * 36
 
 
 def test_stamps_round_trip():
-    stamp = conversions.sec_to_stamp(1700000000.123456789)
+    stamp = messages.sec_to_stamp(1700000000.123456789)
     assert stamp.sec == 1700000000 and abs(stamp.nanosec - 123456789) <= 256
-    assert conversions.stamp_to_ns(Time(sec=3, nanosec=7)) == 3_000_000_007
+    assert messages.stamp_to_ns(Time(sec=3, nanosec=7)) == 3_000_000_007

@@ -3,13 +3,13 @@ Ray-casting range-sensor simulator over analytic scenes (no ROS).
 
 A scene is a set of analytic primitives in a *site* frame (z up, ground at z = 0): infinite
 planes, oriented boxes (yaw about z) and vertical finite cylinders with caps. A sensor model
-gives the beam pattern (spinning multi-beam LiDAR or a 2D laser scanner); a trajectory gives the
-continuous sensor pose. Every ray is intersected exactly with every nearby primitive
-(slab test for boxes, Kay and Kajiya 1986; quadratic for cylinders), so each simulated return
-lies on the analytic surface up to the simulated range noise, which
+gives the beam pattern (spinning multi-beam LiDAR or a 2D laser scanner); a
+:class:`SensorMotion` gives the continuous sensor pose. Every ray is intersected exactly with
+every nearby primitive (slab test for boxes, Kay and Kajiya 1986; quadratic for cylinders),
+so each simulated return lies on the analytic surface up to the simulated range noise, which
 :meth:`Scene.surface_distance` lets a test check.
 
-Realism that odometry needs (see ../shared/ENVIRONMENT.md): the beam elevations are jittered by
+Realism that odometry needs: the beam elevations are jittered by
 up to +-0.3 deg and the azimuth grid gets a random phase in every scan, as real sensors do;
 ranges get Gaussian noise; returns at grazing incidence and a small random fraction drop out.
 With ``sweep=True`` every azimuth column is fired from the pose at its own time within the
@@ -29,8 +29,9 @@ from dataclasses import dataclass, field
 from typing import Callable, Dict, Iterator, List, Optional, Tuple
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
-from .geometry import invert
+from rangereg_ros.core.geometry import invert
 
 _EPS = 1e-6
 _CHUNK = 2048
@@ -372,26 +373,8 @@ class PlanarPath:
         return self.at(s)[0]
 
 
-def _rpy_to_matrix(roll, pitch, yaw) -> np.ndarray:
-    """R = Rz(yaw) Ry(pitch) Rx(roll) for arrays of angles -> (K, 3, 3)."""
-    cr, sr = np.cos(roll), np.sin(roll)
-    cp, sp = np.cos(pitch), np.sin(pitch)
-    cy, sy = np.cos(yaw), np.sin(yaw)
-    R = np.empty(np.shape(yaw) + (3, 3))
-    R[..., 0, 0] = cy * cp
-    R[..., 0, 1] = cy * sp * sr - sy * cr
-    R[..., 0, 2] = cy * sp * cr + sy * sr
-    R[..., 1, 0] = sy * cp
-    R[..., 1, 1] = sy * sp * sr + cy * cr
-    R[..., 1, 2] = sy * sp * cr - cy * sr
-    R[..., 2, 0] = -sp
-    R[..., 2, 1] = cp * sr
-    R[..., 2, 2] = cp * cr
-    return R
-
-
 @dataclass
-class Trajectory:
+class SensorMotion:
     """
     Continuous sensor motion along a path: ``pose(t)`` gives ``T_site_sensor``.
 
@@ -426,7 +409,8 @@ class Trajectory:
         yaw = heading + self.yaw_amp * np.sin(2 * np.pi * t / 4.7)
         z = self.height + self.height_amp * np.sin(2 * np.pi * t / 1.9)
         T = np.zeros((t.size, 4, 4))
-        T[:, :3, :3] = _rpy_to_matrix(roll, pitch, yaw)
+        T[:, :3, :3] = Rotation.from_euler('xyz', np.column_stack(
+            np.broadcast_arrays(roll, pitch, yaw))).as_matrix()
         T[:, 0, 3] = xy[:, 0]
         T[:, 1, 3] = xy[:, 1]
         T[:, 2, 3] = z
@@ -496,7 +480,7 @@ def _street_curve(amplitude=6.0, wavelength=160.0):
 
 
 def street(length: float = 300.0, seed: int = 0, planar: bool = False
-           ) -> Tuple[Scene, Trajectory]:
+           ) -> Tuple[Scene, SensorMotion]:
     """
     Build an urban street: ground, building blocks with gaps, parked cars, poles and trees.
 
@@ -505,11 +489,11 @@ def street(length: float = 300.0, seed: int = 0, planar: bool = False
     """
     rng = np.random.default_rng(10_000 + seed)
     path = PlanarPath(_street_curve(), -40.0, length + 60.0)
-    traj = Trajectory(path, speed=8.0, speed_amp=1.5, speed_period=9.0, s0=40.0, lateral=-2.0,
-                      height=0.35 if planar else 1.73,
-                      roll_amp=0.0 if planar else np.radians(0.4),
-                      pitch_amp=0.0 if planar else np.radians(0.6),
-                      yaw_amp=np.radians(0.5), height_amp=0.0 if planar else 0.02)
+    traj = SensorMotion(path, speed=8.0, speed_amp=1.5, speed_period=9.0, s0=40.0, lateral=-2.0,
+                        height=0.35 if planar else 1.73,
+                        roll_amp=0.0 if planar else np.radians(0.4),
+                        pitch_amp=0.0 if planar else np.radians(0.6),
+                        yaw_amp=np.radians(0.5), height_amp=0.0 if planar else 0.02)
     lane = path.xy_samples(0.5) + 0.0
     # Clearance against the driven lane (offset -2 m), not the centre line.
     _, hd = path.at(np.arange(0.0, path.length, 0.5))
@@ -590,7 +574,7 @@ def _ellipse_curve(a=9.0, b=5.0):
     return curve
 
 
-def indoor(seed: int = 0, planar: bool = False) -> Tuple[Scene, Trajectory]:
+def indoor(seed: int = 0, planar: bool = False) -> Tuple[Scene, SensorMotion]:
     """
     Build an indoor hall 30 m x 20 m x 3 m: walls, partitions, pillars, shelves and furniture.
 
@@ -599,11 +583,11 @@ def indoor(seed: int = 0, planar: bool = False) -> Tuple[Scene, Trajectory]:
     """
     rng = np.random.default_rng(20_000 + seed)
     path = PlanarPath(_ellipse_curve(), 0.0, 4 * np.pi)      # two laps available
-    traj = Trajectory(path, speed=1.2, speed_amp=0.3, speed_period=6.0, s0=0.0, lateral=0.0,
-                      height=0.3 if planar else 0.6,
-                      roll_amp=0.0 if planar else np.radians(0.3),
-                      pitch_amp=0.0 if planar else np.radians(0.3),
-                      yaw_amp=np.radians(1.0), height_amp=0.0 if planar else 0.005)
+    traj = SensorMotion(path, speed=1.2, speed_amp=0.3, speed_period=6.0, s0=0.0, lateral=0.0,
+                        height=0.3 if planar else 0.6,
+                        roll_amp=0.0 if planar else np.radians(0.3),
+                        pitch_amp=0.0 if planar else np.radians(0.3),
+                        yaw_amp=np.radians(1.0), height_amp=0.0 if planar else 0.005)
     b = _SceneBuilder('indoor', clearance_xy=path.xy_samples(0.1), clearance=0.6)
     hx, hy, hz = 15.0, 10.0, 3.0
     b.plane((0, 0, 1), 0.0, refl=0.3)
@@ -679,7 +663,7 @@ class SimScan:
 class Simulator:
     """Simulate scans of ``scene`` by ``sensor`` moving along ``trajectory``."""
 
-    def __init__(self, scene: Scene, sensor: SensorModel, trajectory: Trajectory,
+    def __init__(self, scene: Scene, sensor: SensorModel, trajectory: SensorMotion,
                  rate: float = 10.0, seed: int = 0, t0: float = 0.0) -> None:
         self.scene = scene
         self.sensor = sensor

@@ -25,8 +25,8 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .geometry import invert, rotation_angle
-from .types import FileFormatError
+from rangereg_ros.core.geometry import invert, matrix_to_quat, quat_to_matrix, rotation_angle
+from rangereg_ros.core.types import FileFormatError
 
 KITTI_LENGTHS = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
 
@@ -61,36 +61,6 @@ class Trajectory:
     def length(self) -> float:
         """Travelled distance (m), the sum of position steps."""
         return float(path_distances(self.poses)[-1]) if len(self) else 0.0
-
-
-# --------------------------------------------------------------------------------------------
-# Quaternions (x, y, z, w), as in TUM files and geometry_msgs
-# --------------------------------------------------------------------------------------------
-
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """(K, 4) unit quaternions (x, y, z, w) -> (K, 3, 3) rotation matrices."""
-    q = np.asarray(q, dtype=float).reshape(-1, 4)
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    x, y, z, w = q.T
-    R = np.empty((q.shape[0], 3, 3))
-    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
-    R[:, 0, 1] = 2 * (x * y - z * w)
-    R[:, 0, 2] = 2 * (x * z + y * w)
-    R[:, 1, 0] = 2 * (x * y + z * w)
-    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
-    R[:, 1, 2] = 2 * (y * z - x * w)
-    R[:, 2, 0] = 2 * (x * z - y * w)
-    R[:, 2, 1] = 2 * (y * z + x * w)
-    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
-    return R
-
-
-def matrix_to_quat(R: np.ndarray) -> np.ndarray:
-    """(K, 3, 3) rotation matrices -> (K, 4) quaternions (x, y, z, w), w >= 0."""
-    from scipy.spatial.transform import Rotation
-    q = Rotation.from_matrix(np.asarray(R, dtype=float).reshape(-1, 3, 3)).as_quat()
-    q[q[:, 3] < 0] *= -1
-    return q
 
 
 # --------------------------------------------------------------------------------------------
@@ -334,21 +304,12 @@ def relative_errors(P: np.ndarray, Q: np.ndarray, pairs: np.ndarray
     if len(pairs) == 0:
         return np.zeros(0), np.zeros(0)
     i, j = pairs[:, 0], pairs[:, 1]
-    dP = np.einsum('nij,njk->nik', _inv(P[i]), P[j])
-    dQ = np.einsum('nij,njk->nik', _inv(Q[i]), Q[j])
-    E = np.einsum('nij,njk->nik', _inv(dQ), dP)
+    dP = np.einsum('nij,njk->nik', invert(P[i]), P[j])
+    dQ = np.einsum('nij,njk->nik', invert(Q[i]), Q[j])
+    E = np.einsum('nij,njk->nik', invert(dQ), dP)
     te = np.linalg.norm(E[:, :3, 3], axis=1)
     c = np.clip((np.trace(E[:, :3, :3], axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
     return te, np.arccos(c)
-
-
-def _inv(T: np.ndarray) -> np.ndarray:
-    R = T[:, :3, :3]
-    out = np.zeros_like(T)
-    out[:, :3, :3] = np.transpose(R, (0, 2, 1))
-    out[:, :3, 3] = -np.einsum('nji,nj->ni', R, T[:, :3, 3])
-    out[:, 3, 3] = 1.0
-    return out
 
 
 def distance_pairs(dist: np.ndarray, delta: float, step: int = 1) -> np.ndarray:
@@ -482,6 +443,6 @@ def relative_to_first(poses: np.ndarray) -> np.ndarray:
 
 def deviation(P: np.ndarray, Q: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     """Per-pose translation (m) and rotation (rad) difference of two pose lists."""
-    E = np.einsum('nij,njk->nik', _inv(np.asarray(Q)), np.asarray(P))
+    E = np.einsum('nij,njk->nik', invert(np.asarray(Q)), np.asarray(P))
     return np.linalg.norm(E[:, :3, 3], axis=1), np.array([rotation_angle(e[:3, :3])
                                                           for e in E])

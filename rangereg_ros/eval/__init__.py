@@ -1,0 +1,1 @@
+"""Evaluation: trajectory files and error metrics, ground-truth files, the kiss-icp cross-check."""

@@ -1,0 +1,15 @@
+"""
+Odometry over a stream of scans: the layer between the registration core and the node.
+
+:mod:`.pipeline` (``ScanPipeline``, one scan at a time, the node's and the offline tool's
+code path), :mod:`.local_map` (the bounded voxel map), :mod:`.motion` (prediction and
+deskewing), :mod:`.config` (its configuration). No ROS imports.
+"""
+
+from .config import LocalMapConfig, NODE_DEFAULT_PRESET, PipelineConfig
+from .local_map import VoxelMap
+from .motion import deskew_points, guess_from_increment, scale_motion
+from .pipeline import ScanPipeline, ScanResult
+
+__all__ = ['LocalMapConfig', 'NODE_DEFAULT_PRESET', 'PipelineConfig', 'ScanPipeline',
+           'ScanResult', 'VoxelMap', 'deskew_points', 'guess_from_increment', 'scale_motion']

@@ -1,0 +1,170 @@
+"""
+The odometry pipeline's configuration: reference, filters, motion prior, local map bounds.
+
+Plain data (no ROS); the node declares every field as a ROS parameter with the same dotted
+name, and ``rangereg odometry --set`` takes the same names.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Tuple
+
+from rangereg_ros.core.config import _field_type, coerce_value, ParamSpec, unflatten
+from rangereg_ros.core.types import ConfigError
+
+REFERENCES = ('previous', 'local_map', 'model')
+MOTION_PRIORS = ('constant_velocity', 'none')
+
+
+#: The registration preset of the node and of ``rangereg odometry`` when none is given
+#: (measured faster than ``default`` at no worse drift on LiDAR sequences: bench/odometry.py).
+NODE_DEFAULT_PRESET = 'lidar_odometry'
+
+
+@dataclass(frozen=True)
+class LocalMapConfig:
+    """The bounded voxel map of recent aligned scans (``reference: local_map``)."""
+
+    voxel_size: float = field(default=1.0, metadata={
+        'doc': 'local map voxel edge [m]; each voxel keeps at most points_per_voxel points',
+        'range': (1.0e-3, 100.0)})
+    points_per_voxel: int = field(default=20, metadata={
+        'doc': 'maximum points stored per map voxel', 'range': (1, 1000)})
+    max_points: int = field(default=300000, metadata={
+        'doc': 'maximum points in the map; the oldest are dropped beyond it',
+        'range': (100, 100000000)})
+    max_range: float = field(default=100.0, metadata={
+        'doc': 'map points farther than this from the current sensor position are dropped [m]',
+        'range': (0.1, 10000.0)})
+    insert_fraction: float = field(default=0.5, metadata={
+        'doc': 'a scan is thinned to one point per (fraction x voxel_size) cell before insertion',
+        'range': (0.01, 1.0)})
+    rebuild_fraction: float = field(default=0.1, metadata={
+        'doc': 'the registration target (k-d tree, features) is rebuilt from the map when the '
+               'points added or removed since the last rebuild exceed this fraction of it; '
+               '0 rebuilds after every scan', 'range': (0.0, 1.0)})
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Keys of the odometry pipeline that are not part of the registration core."""
+
+    reference: str = field(default='local_map', metadata={
+        'doc': 'align each scan to: previous (scan to scan), local_map (bounded map of recent '
+               'aligned scans) or model (a fixed model file, model_path)',
+        'choices': REFERENCES})
+    model_path: str = field(default='', metadata={
+        'doc': 'model file for reference=model (point cloud or mesh, any format the core reads)'})
+    min_range: float = field(default=0.0, metadata={
+        'doc': 'drop points closer than this to the sensor [m]', 'range': (0.0, 10000.0)})
+    max_range: float = field(default=100.0, metadata={
+        'doc': 'drop points farther than this from the sensor [m]', 'range': (0.0, 10000.0)})
+    min_points: int = field(default=10, metadata={
+        'doc': 'scans with fewer valid points after filtering are rejected',
+        'range': (3, 100000000)})
+    min_spread: float = field(default=1.0e-3, metadata={
+        'doc': 'scans whose second principal spread is below this are rejected as collinear '
+               'or identical points [m]', 'range': (0.0, 1000.0)})
+    motion_prior: str = field(default='constant_velocity', metadata={
+        'doc': 'initial guess for each scan: constant_velocity (last motion, scaled by the '
+               'stamp interval) or none (last pose)', 'choices': MOTION_PRIORS})
+    deskew: bool = field(default=False, metadata={
+        'doc': 'undo motion during the sweep with per-point times (constant velocity)'})
+    initial_pose: Tuple[float, ...] = field(default=(0.0, 0.0, 0.0, 0.0, 0.0, 0.0), metadata={
+        'doc': 'pose of the first scan in the odom (or model) frame: x y z [m] roll pitch yaw '
+               '[rad]'})
+    local_map: LocalMapConfig = field(default_factory=LocalMapConfig,
+                                      metadata={'section': True})
+
+    def __post_init__(self) -> None:
+        if len(self.initial_pose) != 6:
+            raise ValueError(f'initial_pose needs 6 numbers (x y z roll pitch yaw), got '
+                             f'{list(self.initial_pose)}')
+        if self.max_range <= self.min_range:
+            raise ValueError(f'max_range ({self.max_range}) must exceed min_range '
+                             f'({self.min_range})')
+
+    # ------------------------------------------------------------------ schema
+    def specs(self) -> List[ParamSpec]:
+        """Every flat parameter (dotted names) with type, default, doc and range."""
+        out: List[ParamSpec] = []
+        for obj, prefix in ((self, ''), (self.local_map, 'local_map.')):
+            for f in dataclasses.fields(obj):
+                if f.metadata.get('section'):
+                    continue
+                tp, elem = _field_type(type(obj), f)
+                out.append(ParamSpec(
+                    name=prefix + f.name, type=tp, default=getattr(obj, f.name),
+                    doc=f.metadata.get('doc', ''), range=f.metadata.get('range'),
+                    choices=tuple(f.metadata['choices']) if 'choices' in f.metadata else None,
+                    element_type=elem))
+        return out
+
+    def flatten(self) -> Dict[str, Any]:
+        """Flat ``{'dotted.name': value}`` view (lists, not tuples)."""
+        return {s.name: list(s.default) if isinstance(s.default, tuple) else s.default
+                for s in self.specs()}
+
+    def updated(self, nested: Dict[str, Any]) -> 'PipelineConfig':
+        """Return a validated copy with a nested dict (the YAML form) applied."""
+        if not isinstance(nested, dict):
+            raise ConfigError(f'pipeline configuration must be a mapping, got {nested!r}')
+        nested = dict(nested)
+        local = nested.pop('local_map', None)
+        new_local = self.local_map
+        if local is not None:
+            if not isinstance(local, dict):
+                raise ConfigError(f'local_map must be a mapping, got {local!r}')
+            new_local = _replace(LocalMapConfig, self.local_map, local, 'local_map.')
+        new = _replace(PipelineConfig, self, nested, '')
+        return dataclasses.replace(new, local_map=new_local)
+
+    def with_overrides(self, flat: Dict[str, Any]) -> 'PipelineConfig':
+        """Return a validated copy with flat dotted-name overrides applied."""
+        return self.updated(unflatten(flat))
+
+    @classmethod
+    def from_dict(cls, nested: Dict[str, Any]) -> 'PipelineConfig':
+        return cls().updated(nested)
+
+    def to_dict(self) -> Dict[str, Any]:
+        d = {k: v for k, v in self.flatten().items() if not k.startswith('local_map.')}
+        d['local_map'] = {k.split('.', 1)[1]: v for k, v in self.flatten().items()
+                          if k.startswith('local_map.')}
+        return d
+
+
+def pipeline_keys() -> Tuple[str, ...]:
+    """Top-level YAML keys that belong to :class:`PipelineConfig`."""
+    return tuple(f.name for f in dataclasses.fields(PipelineConfig))
+
+
+def _replace(cls: type, obj: Any, values: Dict[str, Any], prefix: str) -> Any:
+    names = {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get('section')}
+    unknown = sorted(set(values) - set(names))
+    if unknown:
+        raise ConfigError(f'unknown parameter(s) {", ".join(prefix + u for u in unknown)}; '
+                          f'known: {", ".join(prefix + n for n in sorted(names))}')
+    kw = {}
+    for k, v in values.items():
+        tp, elem = _field_type(cls, names[k])
+        kw[k] = coerce_value(prefix + k, v, tp, elem)
+    try:
+        new = dataclasses.replace(obj, **kw)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f'{prefix or "pipeline: "}{err}') from None
+    for f in dataclasses.fields(new):
+        if f.metadata.get('section'):
+            continue
+        rng, choices = f.metadata.get('range'), f.metadata.get('choices')
+        value = getattr(new, f.name)
+        if rng is not None:
+            lo, hi = rng
+            if (lo is not None and value < lo) or (hi is not None and value > hi):
+                raise ConfigError(f'{prefix}{f.name} must be in [{lo}, {hi}], got {value!r}')
+        if choices is not None and value not in choices:
+            raise ConfigError(f'{prefix}{f.name} must be one of {", ".join(choices)}, '
+                              f'got {value!r}')
+    return new

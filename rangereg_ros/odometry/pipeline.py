@@ -1,0 +1,361 @@
+"""
+The per-scan odometry pipeline shared by the ``scan_aligner`` node and ``rangereg odometry``.
+
+One :class:`ScanPipeline` holds everything the node does with a scan, so that the offline tool
+runs the same code path with the same parameters:
+
+1. range filter (``min_range``/``max_range``) and removal of non-finite points;
+2. rejection of degenerate scans (too few points, collinear or identical points) before any
+   state is touched, so a bad scan leaves the pipeline exactly as it was;
+3. optional deskewing with per-point times under a constant-velocity model;
+4. prediction of the pose: constant-velocity motion prior (KISS-ICP, Vizzo et al., RA-L 2023,
+   Sec. III-A), or an external guess (e.g. wheel odometry increments);
+5. ICP with the core :class:`~rangereg_ros.core.icp.Registration` against the reference:
+   the previous scan, a bounded local voxel map of recent aligned scans (KISS-ICP Sec. III-C),
+   or a fixed model read from a file;
+6. map update.
+
+No ROS imports here: numpy, scipy and the core only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import time
+from typing import Any, Dict, Optional, Tuple
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from rangereg_ros.core.config import default_config, RegistrationConfig
+from rangereg_ros.core.geometry import (invert, pose_from_xyzrpy, project_planar,
+                                        transform_points)
+from rangereg_ros.core.icp import Registration
+from rangereg_ros.core.io import load_model, model_points, write_ply
+from rangereg_ros.core.types import RegistrationError, Transform
+from rangereg_ros.core.voxel import first_per_voxel
+
+from .config import PipelineConfig
+from .local_map import VoxelMap
+from .motion import deskew_points, scale_motion
+
+
+@dataclass
+class ScanResult:
+    """What one processed scan produced."""
+
+    stamp_s: float
+    T_odom_sensor: Transform
+    registration: Any                  # core RegistrationResult, None for the first scan
+    points: np.ndarray                 # (N, 3) filtered (and deskewed) scan, sensor frame
+    num_input: int                     # points given to process()
+    num_valid: int                     # after the finite and range filters
+    initial_guess: Transform           # T_odom_sensor the ICP started from
+    timing: Dict[str, float]           # seconds: preprocess, register, map, total
+    first: bool = False
+    index: int = 0
+    source_rows: Optional[np.ndarray] = None   # rows of ``points`` registered (None: all)
+
+    @property
+    def rmse(self) -> float:
+        return float(self.registration.rmse) if self.registration is not None else 0.0
+
+    def residual_cloud(self) -> np.ndarray:
+        """(K, 5) ``x, y, z`` (odom frame), residual [m], weight of the matched points."""
+        reg = self.registration
+        if reg is None or reg.correspondences is None or len(reg.correspondences) == 0:
+            return np.zeros((0, 5))
+        rows = np.asarray(reg.correspondences)[:, 0].astype(np.intp)
+        if self.source_rows is not None:
+            rows = self.source_rows[rows]
+        xyz = transform_points(self.T_odom_sensor, self.points[rows])
+        return np.column_stack([xyz, np.asarray(reg.residuals, dtype=float),
+                                np.asarray(reg.weights, dtype=float)])
+
+
+class ScanPipeline:
+    """
+    Track a range sensor's pose scan by scan (the ``scan_aligner`` node's logic).
+
+    Parameters
+    ----------
+    registration : RegistrationConfig
+        The core ICP configuration (``dof: planar`` makes the pipeline planar: poses are
+        kept to x, y, yaw).
+    config : PipelineConfig
+        Reference, filters, motion prior, deskew, local map bounds.
+    model : optional
+        A preloaded model for ``reference: model`` (otherwise ``config.model_path`` is read
+        with :func:`rangereg_ros.core.io.read_model`).
+
+    """
+
+    def __init__(self, registration: Optional[RegistrationConfig] = None,
+                 config: Optional[PipelineConfig] = None, model: Any = None) -> None:
+        self.registration_config = registration if registration is not None \
+            else default_config()
+        self.config = config if config is not None else PipelineConfig()
+        self._model = model
+        self._build()
+        self.reset()
+
+    # ------------------------------------------------------------------ set-up
+    def _build(self) -> None:
+        self._reg = Registration(self.registration_config)
+        self.planar = self.registration_config.dof == 'planar'
+        self._model_target = None
+        if self.config.reference == 'model':
+            if self._model is None:
+                self._model = load_model(self.config.model_path)
+            self._model_target = self._reg.prepare_target(self._model)
+        # Incremental local map: the target is the map as it is (sampling.apply_to: source),
+        # so its features are kept per point by the map instead of recomputed every scan.
+        self.incremental = (self.config.reference == 'local_map' and not self.planar
+                            and self.registration_config.sampling_apply_to == 'source')
+        m = self._reg.metric
+        needs = bool(m.needs_target_normals or m.needs_covariances
+                     or self._reg._needs_source_features())
+        self.map = VoxelMap(self.config.local_map, keep_features=self.incremental and needs)
+
+    def reconfigure(self, registration: RegistrationConfig, config: PipelineConfig) -> bool:
+        """Swap configurations; keeps tracking unless the reference changed. True if reset."""
+        old = self.config
+        must_reset = (config.reference != old.reference or config.model_path != old.model_path
+                      or config.local_map != old.local_map
+                      or registration.dof != self.registration_config.dof)
+        if config.model_path != old.model_path:
+            self._model = None
+        map_points = self.map.points
+        self.registration_config, self.config = registration, config
+        self._build()
+        if must_reset:
+            self.reset()
+        else:
+            self.map.set_points(map_points)
+            if self._last_points is not None and self.config.reference == 'previous':
+                self._target = self._reg.prepare_target(self._last_points)
+            elif self.config.reference == 'local_map' and len(self.map):
+                self._target = self._prepare_map_target(self.pose[:3, 3])
+        return must_reset
+
+    def _prepare_map_target(self, origin: np.ndarray) -> Any:
+        self._map_changes, self._target_size = 0, len(self.map)
+        return self._prepare_map_target_now(origin)
+
+    def _prepare_map_target_now(self, origin: np.ndarray) -> Any:
+        """
+        Build the registration target for the local map.
+
+        Incremental mode hands the map's kept features and its voxel edge to the core
+        (which uses them as given: the target is not sampled) and features only the points
+        that entered since the last scan, with the k-d tree the target built anyway.
+        """
+        if not self.incremental:
+            return self._reg.prepare_target(self.map.points)
+        edge = self.config.local_map.voxel_size
+        if not self.map.keep_features:
+            return self._reg.prepare_target(self.map.points, resolution=edge)
+        feats = self.map.features()
+        target = self._reg.prepare_target(self.map.points, features=feats, resolution=edge)
+        level = target.levels[0]
+        if self.map.num_pending:
+            if level.features is not feats or len(level) != len(self.map):
+                # the core did not keep the given arrays: feature the map, then prepare again
+                self.map.compute_pending_features(cKDTree(self.map.points),
+                                                  self.registration_config.features.k_neighbors,
+                                                  origin)
+                return self._reg.prepare_target(self.map.points, features=self.map.features(),
+                                                resolution=edge)
+            self.map.compute_pending_features(
+                level.tree, self.registration_config.features.k_neighbors, origin)
+        return target
+
+    def reset(self) -> None:
+        """Forget the trajectory and the map; the next scan starts at ``initial_pose``."""
+        self.T_initial = pose_from_xyzrpy(self.config.initial_pose)
+        if self.planar:
+            self.T_initial = project_planar(self.T_initial)
+        self.pose: Optional[Transform] = None
+        self.delta = np.eye(4)          # T_last_current of the last motion
+        self.delta_dt = 0.0             # seconds the last motion took
+        self.last_stamp: Optional[float] = None
+        self.count = 0
+        self._last_points: Optional[np.ndarray] = None
+        self._target = None
+        self._map_changes, self._target_size = 0, 0
+        self.map.clear()
+
+    @property
+    def initialized(self) -> bool:
+        return self.pose is not None
+
+    # ------------------------------------------------------------------ per scan
+    def preprocess(self, points: np.ndarray, times: Optional[np.ndarray] = None
+                   ) -> Tuple[np.ndarray, Optional[np.ndarray]]:
+        """
+        Finite and range filter, degeneracy check; (points (N, 3), times or None).
+
+        Raises ValueError naming the problem when the scan is unusable.
+        """
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] not in (2, 3):
+            raise ValueError(f'Expected `points` to have shape (N, 3) or (N, 2), got '
+                             f'{pts.shape}')
+        if pts.shape[1] == 2:
+            pts = np.column_stack([pts, np.zeros(pts.shape[0])])
+        t = None
+        if times is not None:
+            t = np.asarray(times, dtype=np.float64).reshape(-1)
+            if t.shape[0] != pts.shape[0]:
+                raise ValueError(f'times has {t.shape[0]} entries for {pts.shape[0]} points')
+        n_in = pts.shape[0]
+        if n_in == 0:
+            raise ValueError('empty scan (0 points)')
+        finite = np.isfinite(pts).all(axis=1)
+        if t is not None:
+            finite &= np.isfinite(t)
+        with np.errstate(invalid='ignore', over='ignore'):
+            r2 = np.einsum('ij,ij->i', pts, pts)
+        cfg = self.config
+        keep = finite & (r2 >= cfg.min_range ** 2) & (r2 <= cfg.max_range ** 2)
+        n = int(keep.sum())
+        if n < cfg.min_points:
+            raise ValueError(
+                f'scan has {n} valid points of {n_in} (need {cfg.min_points}; '
+                f'{n_in - int(finite.sum())} non-finite, range filter '
+                f'[{cfg.min_range}, {cfg.max_range}] m)')
+        if not keep.all():
+            pts = pts[keep]
+            t = t[keep] if t is not None else None
+        # principal spreads: collinear or identical points cannot be registered
+        sub = pts[:: max(1, n // 5000)]
+        ev = np.linalg.eigvalsh(np.cov(sub.T))
+        spread = float(np.sqrt(max(ev[1], 0.0)))
+        if spread < cfg.min_spread:
+            kind = 'identical' if np.sqrt(max(ev[2], 0.0)) < cfg.min_spread else 'collinear'
+            raise ValueError(f'scan points are {kind} (second principal spread {spread:.3g} m '
+                             f'< min_spread {cfg.min_spread} m)')
+        return pts, t
+
+    def predict(self, stamp_s: float) -> Transform:
+        """Predict the pose of a scan at ``stamp_s`` from the motion prior."""
+        if self.pose is None:
+            return self.T_initial.copy()
+        if self.config.motion_prior == 'none' or self.delta_dt <= 0.0:
+            return self.pose.copy()
+        s = (stamp_s - self.last_stamp) / self.delta_dt
+        s = float(np.clip(s, 0.0, 10.0))
+        return self.pose @ scale_motion(self.delta, s)
+
+    def process(self, points: np.ndarray, stamp_s: float, times: Optional[np.ndarray] = None,
+                guess_T_odom_sensor: Optional[Transform] = None) -> ScanResult:
+        """
+        Align one scan and update the state; the state is untouched when this raises.
+
+        Parameters
+        ----------
+        points : (N, 3) or (N, 2) array
+            The scan in the sensor frame [m]; non-finite rows are dropped.
+        stamp_s : float
+            Scan time [s]; must increase from scan to scan.
+        times : (N,) array, optional
+            Per-point times in seconds relative to ``stamp_s`` (for ``deskew``).
+        guess_T_odom_sensor : (4, 4), optional
+            External initial guess replacing the motion prior.
+
+        Raises
+        ------
+        ValueError
+            Unusable scan (empty, too few valid points, degenerate, stamp not increasing).
+        RegistrationError
+            The core could not align the scan.
+
+        """
+        t0 = time.perf_counter()
+        stamp_s = float(stamp_s)
+        if not np.isfinite(stamp_s):
+            raise ValueError(f'scan stamp is not finite ({stamp_s})')
+        if self.last_stamp is not None and stamp_s <= self.last_stamp:
+            raise ValueError(f'scan stamp {stamp_s:.6f} s does not advance past the last '
+                             f'scan at {self.last_stamp:.6f} s (by '
+                             f'{stamp_s - self.last_stamp:.6f} s)')
+        if guess_T_odom_sensor is not None:
+            guess_T_odom_sensor = np.asarray(guess_T_odom_sensor, dtype=np.float64)
+            if guess_T_odom_sensor.shape != (4, 4) or not np.isfinite(guess_T_odom_sensor).all():
+                raise ValueError('guess_T_odom_sensor must be a finite 4x4 matrix')
+        pts, t = self.preprocess(points, times)
+        dt = stamp_s - self.last_stamp if self.last_stamp is not None else 0.0
+        if self.config.deskew and t is not None and self.delta_dt > 0.0:
+            pts = deskew_points(pts, t, self.delta, self.delta_dt)
+        guess = guess_T_odom_sensor if guess_T_odom_sensor is not None \
+            else self.predict(stamp_s)
+        if self.planar:
+            guess = project_planar(guess)
+        source, source_rows = pts, None
+        if self.incremental:
+            # one point per map insertion cell: registered, and inserted into the map
+            lm = self.config.local_map
+            source_rows = first_per_voxel(pts, lm.insert_fraction * lm.voxel_size)
+            source = pts[source_rows]
+        t1 = time.perf_counter()
+        result = None
+        pose = guess
+        if self.config.reference == 'model':
+            result = self._reg.register(pts, self._model_target, init_T_target_source=guess)
+            pose = result.T_target_source
+        elif self.pose is not None:
+            if self.config.reference == 'previous':
+                init = invert(self.pose) @ guess
+                result = self._reg.register(pts, self._target, init_T_target_source=init)
+                pose = self.pose @ result.T_target_source
+            else:
+                result = self._reg.register(source, self._target, init_T_target_source=guess)
+                pose = result.T_target_source
+        if self.planar:
+            pose = project_planar(pose)
+        if not np.isfinite(pose).all():
+            raise RegistrationError('registration produced a non-finite pose')
+        t2 = time.perf_counter()
+        # commit: nothing above changed the state
+        first = self.pose is None
+        if not first:
+            self.delta = invert(self.pose) @ pose
+            self.delta_dt = dt
+        self.pose = pose
+        self.last_stamp = stamp_s
+        if self.config.reference == 'previous':
+            self._last_points = pts
+            self._target = self._reg.prepare_target(pts)
+        elif self.config.reference == 'local_map':
+            added, removed = self.map.update(transform_points(pose, source), pose[:3, 3],
+                                             thinned=source_rows is not None)
+            self._map_changes += added + removed
+            if self._target is None or self._map_changes > \
+                    self.config.local_map.rebuild_fraction * self._target_size:
+                self._target = self._prepare_map_target(pose[:3, 3])
+        t3 = time.perf_counter()
+        self.count += 1
+        return ScanResult(
+            stamp_s=stamp_s, T_odom_sensor=pose.copy(), registration=result, points=pts,
+            num_input=int(np.asarray(points).shape[0]), num_valid=int(pts.shape[0]),
+            initial_guess=guess, first=first, index=self.count - 1, source_rows=source_rows,
+            timing={'preprocess': t1 - t0, 'register': t2 - t1, 'map': t3 - t2,
+                    'total': t3 - t0})
+
+    def map_points(self) -> np.ndarray:
+        """Return the current reference as (M, 3) points in the odom (or model) frame."""
+        if self.config.reference == 'local_map':
+            return self.map.points.copy()
+        if self.config.reference == 'previous':
+            if self._last_points is None:
+                return np.zeros((0, 3))
+            return transform_points(self.pose, self._last_points)
+        return model_points(self._model)
+
+    def save_map(self, path: str) -> int:
+        """Write :meth:`map_points` as a binary little-endian PLY; returns the point count."""
+        pts = self.map_points()
+        if pts.shape[0] == 0:
+            raise ValueError('the map is empty: no scan has been aligned yet')
+        write_ply(path, pts)
+        return int(pts.shape[0])

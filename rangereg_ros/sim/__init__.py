@@ -1,0 +1,1 @@
+"""The ray-casting range-sensor simulator (scenes, sensors, sensor motion, sequences)."""
