@@ -34,8 +34,8 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .geometry import estimate_features, so3_exp
-from .voxel import voxel_downsample
+from ..geometry import estimate_features, so3_exp
+from ..voxel import voxel_downsample
 
 Array = np.ndarray
 
