@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from rangereg_ros.core.metrics import METRICS
 from rangereg_ros.core.solvers import closed_form_solve, SOLVERS
 
 CLOSED = ['svd', 'quaternion', 'orthonormal', 'dual_quaternion']
@@ -30,6 +31,15 @@ def _case(kind, rng):
 
 def test_registry_lists_all_closed_forms_and_iteratives():
     assert set(CLOSED) | {'linearized', 'gauss_newton'} == set(SOLVERS.names())
+
+
+def test_metrics_ask_the_solvers_which_apply():
+    """Closed forms minimise point-to-point only; the iterative solvers any metric."""
+    assert {n for n in SOLVERS.names() if SOLVERS.get(n).closed_form} == set(CLOSED)
+    assert METRICS.get('point_to_point').solvers == set(SOLVERS.names())
+    for name in ('point_to_plane', 'symmetric', 'plane_to_plane'):
+        assert METRICS.get(name).solvers == {'linearized', 'gauss_newton'}, name
+        assert METRICS.create(name).solvers == METRICS.get(name).solvers
 
 
 @pytest.mark.parametrize('kind', ['general', 'planar', 'nearly_planar', 'nearly_collinear',

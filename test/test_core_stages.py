@@ -1,5 +1,7 @@
 """Every registered variant of every stage works in a full pipeline with known truth."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -43,7 +45,7 @@ def _align(scans, overrides, trans_tol=0.01, rot_tol=0.2):
 @pytest.mark.parametrize('name', SAMPLERS.names())
 def test_every_sampler(scans, name):
     extra = {'sampling.random.ratio': 0.2} if name == 'random' else {}
-    if name not in ('voxel', 'all'):   # sparse samplers select source points (R-L 2001)
+    if not SAMPLERS.get(name).dense:   # sparse samplers select source points (R-L 2001)
         extra['sampling.apply_to'] = 'source'
     _align(scans, {'sampling.method': name, **extra})
 
@@ -59,8 +61,8 @@ def test_every_matcher(scans, name):
 
 @pytest.mark.parametrize('name', WEIGHTERS.names())
 def test_every_weighter(scans, name):
-    extra = {f'weighting.{name}.scale_estimate': 'mad'} if name in (
-        'huber', 'cauchy', 'geman_mcclure', 'tukey') else {}
+    robust = 'scale_estimate' in {f.name for f in dataclasses.fields(WEIGHTERS.get(name))}
+    extra = {f'weighting.{name}.scale_estimate': 'mad'} if robust else {}
     _align(scans, {'weighting.method': name, **extra})
 
 

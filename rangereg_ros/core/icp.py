@@ -2,9 +2,12 @@
 The ICP loop (Besl and McKay 1992) over the six Rusinkiewicz-Levoy (2001) stages.
 
 ``Registration`` composes one variant per stage from a :class:`RegistrationConfig`;
-``prepare_target`` builds the target's search structures once (per schedule level), and
-``register`` runs select -> match -> reject -> weight -> minimise until convergence, coarse
-to fine over ``schedule.scales``.
+``prepare_target`` builds the target's search structures once, as a :class:`PreparedTarget`
+of one :class:`~.matching.TargetLevel` per schedule level, and ``register`` runs
+select -> match -> reject -> weight -> minimise until convergence, coarse to fine over
+``schedule.scales``. The loop reads only what the variants declare (``Sampler.dense`` and
+``hierarchical``, ``needs_source_normals``, ``Rejector.gate``, ``Solver.supports``), never
+their names, so a new variant is one class in its stage's module.
 """
 
 from __future__ import annotations
@@ -20,12 +23,12 @@ from .config import load_config, RegistrationConfig
 from .geometry import (estimate_features, LocalFeatures, orthonormalize, project_planar,
                        regularized_covariances, rotate_vectors, rotation_angle,
                        transform_points)
-from .matching import PreparedTarget
-from .metrics import METRICS, PLANAR_IDX
+from .matching import TargetLevel
+from .metrics import METRICS
+from .models import PointSet
 from .rejection import RejectionContext
-from .solvers import SOLVERS
+from .solvers import PLANAR_IDX, SOLVERS
 from .types import as_points, Correspondences, FloatArray, RegistrationError, Transform
-from .voxel import voxel_size_for_count
 
 
 @dataclass(frozen=True)
@@ -95,10 +98,10 @@ class RegistrationResult:
                 f'pairs={self.num_correspondences}, time_s={self.time_s:.4f})')
 
 
-class PreparedTargets:
+class PreparedTarget:
     """A target prepared for every schedule level (reusable across registrations)."""
 
-    def __init__(self, levels: List[PreparedTarget], scales, time_s: float,
+    def __init__(self, levels: List[TargetLevel], scales, time_s: float,
                  resolution: float) -> None:
         self.levels = levels
         self.scales = tuple(scales)
@@ -119,19 +122,22 @@ class Registration:
         self.metric = METRICS.create(c.metric)
         self.solver = SOLVERS.create(c.solver)
         self.planar = c.dof == 'planar'
-        self._gates = [r for r in self.rejectors if r.name == 'max_distance']
+        m = self.metric
+        # the per-point source features any stage asks for (normals and curvature come from
+        # one PCA, covariances from the same neighbourhoods)
+        self.needs_source_features = bool(
+            m.needs_covariances
+            or any(stage.needs_source_normals
+                   for stage in (m, self.matcher, self.weighter, *self.rejectors)))
 
     def gate(self, resolution: float, scale: float) -> float:
-        """Largest pair distance searched at a level (the tightest max_distance gate)."""
-        return min((r.gate(resolution, scale) for r in self._gates), default=np.inf)
+        """Return the largest pair distance searched at a level: the tightest rejector gate."""
+        return min((r.gate(resolution, scale) for r in self.rejectors), default=np.inf)
 
     def resolution(self, points) -> float:
         """Return the registration's length scale [m]: the voxel edge (given or automatic)."""
-        explicit = getattr(self.sampler, 'voxel_size', 0.0)
-        if explicit:
-            return float(explicit)
-        target = getattr(self.sampler, 'target_points', 8000)
-        return voxel_size_for_count(points, target) or _spacing(points)
+        return (self.sampler.fixed_resolution() or self.sampler.automatic_resolution(points)
+                or _spacing(points))
 
     def __repr__(self) -> str:
         return f'Registration({self.config!r})'
@@ -139,7 +145,7 @@ class Registration:
     # ------------------------------------------------------------------ target
     def prepare_target(self, target: Any, normals: Optional[FloatArray] = None,
                        organized_shape=None, features: Optional[LocalFeatures] = None,
-                       resolution: float = 0.0) -> PreparedTargets:
+                       resolution: float = 0.0) -> PreparedTarget:
         """
         Build search structures and features for every schedule level.
 
@@ -147,12 +153,12 @@ class Registration:
         used as they are when the target is not sampled; ``resolution`` [m] overrides the
         automatic length scale (a map keeps its voxel edge).
         """
-        if isinstance(target, PreparedTargets):
+        if isinstance(target, PreparedTarget):
             return target
         t0 = time.perf_counter()
         c = self.config
+        sampler = self.sampler
         model = None
-        from .models import PointSet
         if isinstance(target, PointSet):
             # A point set is sampled like a raw cloud; only given normals are kept.
             if normals is None:
@@ -162,7 +168,7 @@ class Registration:
             model = target
             lo, hi = target.bounds()
             diag = float(np.linalg.norm(np.asarray(hi) - np.asarray(lo)))
-            spacing = getattr(self.sampler, 'voxel_size', 0.0) or diag / 200.0
+            spacing = sampler.fixed_resolution() or diag / 200.0
             target_pts = as_points(target.sample_points(min(spacing, diag / 50.0)), 'target')
         else:
             target_pts = as_points(target, 'target')
@@ -171,31 +177,29 @@ class Registration:
             raise RegistrationError('the target has no finite points')
         f = c.features
         res = resolution or self.resolution(target_pts)
-        levels = []
-        sparse = self.sampler.name not in ('voxel', 'all')
         full = None
-        # Voxel levels are built finest first, each coarser one from the previous level's
-        # points (the points are the same kind, the cost falls with every level).
+        # Levels are built finest first; a hierarchical sampler samples each coarser one from
+        # the previous level's points (the points are the same kind, the cost falls).
         order = np.argsort(c.schedule.scales)
-        by_level: Dict[int, PreparedTarget] = {}
+        by_level: Dict[int, TargetLevel] = {}
         base_idx = np.arange(len(target_pts))
         for li in order:
             s = c.schedule.scales[li]
             feats = None
             if c.sampling_apply_to in ('target', 'both') and model is None:
                 tn = normals
-                if (getattr(self.sampler, 'needs_normals', False) or sparse) and tn is None:
+                if (sampler.needs_normals or not sampler.dense) and tn is None:
                     # sparse samplers: features from the full cloud (see _prepare_source)
                     if full is None:
                         full = estimate_features(target_pts, f.k_neighbors)
                     tn = full.normals
-                if self.sampler.name == 'voxel':
-                    idx = base_idx[self.sampler(target_pts[base_idx], None, s, res)]
+                if sampler.hierarchical:
+                    idx = base_idx[sampler(target_pts[base_idx], None, s, res)]
                     base_idx = idx
                 else:
-                    idx = self.sampler(target_pts, tn, s, res)
-                if full is not None and sparse:
-                    feats = _take_features(full, idx)
+                    idx = sampler(target_pts, tn, s, res)
+                if full is not None and not sampler.dense:
+                    feats = full.take(idx)
             else:
                 idx = None
                 feats = features
@@ -205,13 +209,13 @@ class Registration:
                     by_level[li] = shared
                     continue
                 idx = np.arange(len(target_pts))
-            by_level[li] = PreparedTarget(
+            by_level[li] = TargetLevel(
                 target_pts[idx], f.k_neighbors, f.covariance_epsilon, model=model,
                 organized_shape=organized_shape if len(idx) == len(target_pts) else None,
                 viewpoint=np.array([f.viewpoint_x, f.viewpoint_y, f.viewpoint_z]),
                 normals=None if normals is None else normals[idx], features=feats)
         levels = [by_level[i] for i in range(len(c.schedule.scales))]
-        return PreparedTargets(levels, c.schedule.scales, time.perf_counter() - t0, res)
+        return PreparedTarget(levels, c.schedule.scales, time.perf_counter() - t0, res)
 
     # ------------------------------------------------------------------ register
     def register(self, source: Any, target: Any,
@@ -300,19 +304,12 @@ class Registration:
             extra={'target_points': corr.target_points})
 
     # ------------------------------------------------------------------ helpers
-    def _needs_source_features(self) -> bool:
-        m = self.metric
-        return bool(m.needs_source_normals or m.needs_covariances
-                    or getattr(self.matcher, 'needs_source_normals', False)
-                    or self.weighter.name == 'normal_compatibility'
-                    or any(r.name == 'normal_angle' for r in self.rejectors))
-
     def _prepare_source_levels(self, src, source_normals, scales, res):
-        """Per-level sampled sources; voxel levels finest first, each from the previous."""
+        """Per-level sampled sources, finest first; hierarchical ones each from the previous."""
         out = {}
         base = np.arange(len(src))
         for li in np.argsort(scales):
-            if self.sampler.name == 'voxel' and self.config.sampling_apply_to in (
+            if self.sampler.hierarchical and self.config.sampling_apply_to in (
                     'source', 'both'):
                 pts, nrm, cov, curv, rows = self._prepare_source(
                     src[base], None if source_normals is None else source_normals[base],
@@ -328,20 +325,19 @@ class Registration:
         """
         Sample the source and compute the features the stages need.
 
-        Voxel sampling keeps a regular cloud, so features come from the sampled points
+        A dense sampler keeps a regular cloud, so features come from the sampled points
         (as small_gicp does); sparse samplers (random, uniform, normal-space, stable)
         would leave irregular neighbourhoods, so their features come from the full cloud.
         """
         c = self.config
         f = c.features
         vp = np.array([f.viewpoint_x, f.viewpoint_y, f.viewpoint_z])
-        needs = self._needs_source_features()
-        sparse = self.sampler.name not in ('voxel', 'all')
+        needs = self.needs_source_features
+        sparse = not self.sampler.dense
         full = None
         if c.sampling_apply_to in ('source', 'both'):
             pre = source_normals
-            if (getattr(self.sampler, 'needs_normals', False) or (needs and sparse)) \
-                    and pre is None:
+            if (self.sampler.needs_normals or (needs and sparse)) and pre is None:
                 full = estimate_features(src, f.k_neighbors, viewpoint=vp)
                 pre = full.normals
             rows = self.sampler(src, pre, scale, res)
@@ -351,7 +347,7 @@ class Registration:
         nrm = cov = curv = None
         if needs:
             if full is not None:
-                feats = _take_features(full, rows)
+                feats = full.take(rows)
             else:
                 feats = estimate_features(pts, f.k_neighbors, cKDTree(pts), vp)
             nrm = feats.normals if source_normals is None else source_normals[rows]
@@ -360,13 +356,10 @@ class Registration:
                 cov = regularized_covariances(feats, f.covariance_epsilon)
         return pts, nrm, cov, curv, rows
 
-    def _pairs(self, T, pts, nrm, cov, curv, tgt: PreparedTarget, gate, scale, res):
+    def _pairs(self, T, pts, nrm, cov, curv, tgt: TargetLevel, gate, scale, res):
         moved = transform_points(T, pts)
         mn = None if nrm is None else rotate_vectors(T, nrm)
-        if self.matcher.name == 'compatible':
-            corr = self.matcher(moved, tgt, gate, mn, curv)
-        else:
-            corr = self.matcher(moved, tgt, gate, mn)
+        corr = self.matcher(moved, tgt, gate, source_normals=mn, source_curvature=curv)
         si = corr.source_idx
         if mn is not None:
             corr.source_normals = mn[si]
@@ -419,10 +412,6 @@ class Registration:
         except np.linalg.LinAlgError:
             cov[:] = np.inf
         return cov, Degeneracy(cond, lam, dirs, bool(weak.any()))
-
-
-def _take_features(feats: LocalFeatures, rows) -> LocalFeatures:
-    return feats.take(rows)
 
 
 def _plane_cov(normals, eps):

@@ -1,14 +1,16 @@
 """
 Stage 2 of Rusinkiewicz-Levoy (2001): pairing source points with the target.
 
-A :class:`PreparedTarget` holds what is expensive to build once per target (k-d tree,
-normals, curvature, covariances, a range image); matchers are cheap value objects.
+A :class:`TargetLevel` holds what is expensive to build once per target and schedule level
+(k-d tree, normals, curvature, covariances, a range image); matchers are cheap value objects
+that all take the same arguments, whether or not they use the source's normals and
+curvature.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Dict, Optional, Protocol, Tuple
+from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -16,14 +18,14 @@ from scipy.spatial import cKDTree
 from .geometry import (estimate_features, LocalFeatures, query_workers,
                        regularized_covariances)
 from .registry import check_range, Registry
-from .types import Correspondences, FloatArray, Normals, Points
+from .types import ConfigError, Correspondences, FloatArray, Normals, Points
 
 
-class PreparedTarget:
+class TargetLevel:
     """
-    A registration target with its search structures and surface features.
+    One schedule level of a registration target: search structures and surface features.
 
-    ``points`` is the (possibly down-sampled) target cloud. When the target is an
+    ``points`` is the (possibly down-sampled) target cloud at this level. When the target is an
     analytic or mesh model (``model``), closest-point queries go to the model itself
     (exact), and ``points`` is a dense sampling of it used by the other matchers.
     """
@@ -96,18 +98,32 @@ class PreparedTarget:
         return self._boundary
 
 
-class Matcher(Protocol):
-    name: str
-    needs_source_normals: bool
+class Matcher:
+    """
+    A matching variant: the stage's interface and the defaults of its capabilities.
 
-    def __call__(self, source: Points, target: PreparedTarget, max_distance: float,
-                 source_normals: Optional[Normals] = None) -> Correspondences: ...
+    Every matcher is called with all the per-point source arrays the loop has
+    (``source_normals``, ``source_curvature``: None unless some stage needs them);
+    ``needs_source_normals`` asks the loop to compute them (normals and curvature come
+    from one PCA). ``max_distance`` [m] bounds the search (``np.inf``: unbounded).
+    """
+
+    name: str
+    needs_source_normals = False
+
+    def __post_init__(self) -> None:
+        check_range(f'matching.{self.name}', self)
+
+    def __call__(self, source: Points, target: TargetLevel, max_distance: float,
+                 source_normals: Optional[Normals] = None,
+                 source_curvature: Optional[FloatArray] = None) -> Correspondences:
+        raise NotImplementedError
 
 
 MATCHERS: Registry[Matcher] = Registry('matching')
 
 
-def _pairs(src_idx, tgt_idx, source, target: PreparedTarget, tgt_points=None,
+def _pairs(src_idx, tgt_idx, source, target: TargetLevel, tgt_points=None,
            tgt_normals=None, distances=None) -> Correspondences:
     tp = target.points[tgt_idx] if tgt_points is None else tgt_points
     d = np.linalg.norm(source[src_idx] - tp, axis=1) if distances is None else distances
@@ -116,7 +132,7 @@ def _pairs(src_idx, tgt_idx, source, target: PreparedTarget, tgt_points=None,
                            target_normals=tgt_normals)
 
 
-def _candidates(source: Points, target: PreparedTarget, k: int, max_distance: float):
+def _candidates(source: Points, target: TargetLevel, k: int, max_distance: float):
     """Find the k nearest target points within the gate: (distances, indices, valid), (N, k)."""
     k = min(k, len(target))
     bound = max_distance if np.isfinite(max_distance) else np.inf
@@ -127,23 +143,17 @@ def _candidates(source: Points, target: PreparedTarget, k: int, max_distance: fl
     return d, np.where(valid, j, 0), valid
 
 
-class _Checked:
-    needs_source_normals = False
-
-    def __post_init__(self) -> None:
-        check_range(f'matching.{self.name}', self)
-
-
 @MATCHERS.register('closest_point')
 @dataclass(frozen=True)
-class ClosestPointMatcher(_Checked):
+class ClosestPointMatcher(Matcher):
     """
     The closest target point (Besl and McKay 1992), by k-d tree (Zhang 1994).
 
     For mesh and analytic targets the exact closest point on the model is used.
     """
 
-    def __call__(self, source, target, max_distance, source_normals=None):
+    def __call__(self, source, target, max_distance, source_normals=None,
+                 source_curvature=None):
         if target.model is not None:
             cp = target.model.closest_points(source)
             keep = np.flatnonzero(cp.distances <= max_distance)
@@ -158,7 +168,7 @@ class ClosestPointMatcher(_Checked):
 
 @MATCHERS.register('normal_shooting')
 @dataclass(frozen=True)
-class NormalShootingMatcher(_Checked):
+class NormalShootingMatcher(Matcher):
     """
     Normal shooting (Chen and Medioni 1992).
 
@@ -169,7 +179,8 @@ class NormalShootingMatcher(_Checked):
     k: int = field(default=10, metadata={'doc': 'candidates per source point', 'range': (1, 100)})
     needs_source_normals = True
 
-    def __call__(self, source, target, max_distance, source_normals=None):
+    def __call__(self, source, target, max_distance, source_normals=None,
+                 source_curvature=None):
         d, jj, valid = _candidates(source, target, self.k, max_distance)
         off = target.points[jj] - source[:, None, :]
         along = np.einsum('nkj,nj->nk', off, source_normals)
@@ -182,7 +193,7 @@ class NormalShootingMatcher(_Checked):
 
 @MATCHERS.register('projection')
 @dataclass(frozen=True)
-class ProjectionMatcher(_Checked):
+class ProjectionMatcher(Matcher):
     """
     Reverse calibration (Blais and Levine 1995): pairing through the target's range image.
 
@@ -207,7 +218,7 @@ class ProjectionMatcher(_Checked):
     window: int = field(default=1, metadata={'doc': 'half-size of the pixel search window',
                                              'range': (0, 10)})
 
-    def _pixels(self, pts: Points, target: PreparedTarget, image_key: str):
+    def _pixels(self, pts: Points, target: TargetLevel, image_key: str):
         if self.camera == 'pinhole':
             z = pts[:, 2]
             with np.errstate(divide='ignore', invalid='ignore'):
@@ -225,14 +236,13 @@ class ProjectionMatcher(_Checked):
         v = np.round((el - lo) / max(hi - lo, 1e-9) * (self.height - 1))
         return u, v, rng > 0, self.width, self.height
 
-    def _image(self, target: PreparedTarget) -> Tuple[np.ndarray, int, int]:
+    def _image(self, target: TargetLevel) -> Tuple[np.ndarray, int, int]:
         key = f'range_image:{self.camera}:{self.width}x{self.height}:{self.fx},{self.fy},' \
               f'{self.cx},{self.cy}'
         if key in target.cache:
             return target.cache[key]
         if self.camera == 'organized':
             if target.organized_shape is None:
-                from .types import ConfigError
                 raise ConfigError('matching.projection.camera organized needs an organized '
                                   'target (height x width grid)')
             h, w = target.organized_shape
@@ -253,7 +263,8 @@ class ProjectionMatcher(_Checked):
         target.cache[key] = (img, w, h)
         return target.cache[key]
 
-    def __call__(self, source, target, max_distance, source_normals=None):
+    def __call__(self, source, target, max_distance, source_normals=None,
+                 source_curvature=None):
         img, w, h = self._image(target)
         if self.camera == 'organized':
             # Pixel of a source point = pixel of its nearest target point's grid cell.
@@ -286,7 +297,7 @@ class ProjectionMatcher(_Checked):
 
 @MATCHERS.register('compatible')
 @dataclass(frozen=True)
-class CompatibleMatcher(_Checked):
+class CompatibleMatcher(Matcher):
     """
     Matching using invariants (Pulli 1999; Sharp, Lee and Wehe 2002).
 

@@ -4,38 +4,59 @@ Stage 5 of Rusinkiewicz-Levoy (2001): the error metric.
 A metric gives per-pair scalar residuals (metres, used by weighting, rejection and the
 RMSE) and the Gauss-Newton system ``H dxi = -g`` for a left perturbation
 ``T <- exp(dxi) T`` with ``dxi = (omega, v)`` (rotation first), evaluated at the current
-pairs (source points already moved by the current estimate). ``solvers`` names the
-minimisers that are valid for the metric.
+pairs (source points already moved by the current estimate). Which minimisers apply is
+asked of the solvers (``Solver.supports``), not listed here.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol, Tuple
+from typing import FrozenSet, Tuple
 
 import numpy as np
 
-from .geometry import skew
+from .geometry import make_transform, skew, so3_exp
 from .registry import Registry
+from .solvers import SOLVERS, solve_normal_equations
 from .types import Correspondences, FloatArray
 
-METRICS: Registry['Metric'] = Registry('metric')
 
-CLOSED_FORMS = frozenset({'svd', 'quaternion', 'orthonormal', 'dual_quaternion'})
-ITERATIVE = frozenset({'linearized', 'gauss_newton'})
+class _SupportedSolvers:
+    """``Metric.solvers``: the names of the registered solvers that support the metric."""
+
+    def __get__(self, obj, owner) -> FrozenSet[str]:
+        return frozenset(n for n in SOLVERS.names() if SOLVERS.get(n).supports(owner))
 
 
-class Metric(Protocol):
+class Metric:
+    """
+    An error metric: the stage's interface and the defaults of its capabilities.
+
+    ``needs_source_normals``, ``needs_target_normals`` and ``needs_covariances`` ask the loop
+    to attach those to the pairs; ``min_pairs`` is the fewest pairs that constrain the pose;
+    ``closed_form``: the minimum has a closed form in the paired points alone (Horn 1987),
+    so the closed-form solvers apply. ``solvers`` lists the registered solvers that support
+    the metric.
+    """
+
     name: str
-    solvers: frozenset
-    needs_source_normals: bool
-    needs_target_normals: bool
-    needs_covariances: bool
+    needs_source_normals = False
+    needs_target_normals = False
+    needs_covariances = False
+    closed_form = False
+    min_pairs = 6
+    solvers = _SupportedSolvers()
 
-    def residuals(self, corr: Correspondences) -> FloatArray: ...
+    def residuals(self, corr: Correspondences) -> FloatArray:
+        raise NotImplementedError
 
     def system(self, corr: Correspondences, w: FloatArray
-               ) -> Tuple[FloatArray, FloatArray, float, int]: ...
+               ) -> Tuple[FloatArray, FloatArray, float, int]:
+        """Return ``(H, g, weighted cost, number of scalar residuals)``."""
+        raise NotImplementedError
+
+
+METRICS: Registry[Metric] = Registry('metric')
 
 
 def _weighted_normal_equations(J: FloatArray, e: FloatArray, w: FloatArray):
@@ -46,10 +67,10 @@ def _weighted_normal_equations(J: FloatArray, e: FloatArray, w: FloatArray):
 
 @METRICS.register('point_to_point')
 @dataclass(frozen=True)
-class PointToPointMetric:
+class PointToPointMetric(Metric):
     """``sum w |R p + t - q|^2`` (Besl and McKay 1992, Eq. 5 of Sec. III)."""
 
-    solvers = CLOSED_FORMS | ITERATIVE
+    closed_form = True
     needs_source_normals = False
     needs_target_normals = False
     needs_covariances = False
@@ -73,10 +94,9 @@ class PointToPointMetric:
 
 @METRICS.register('point_to_plane')
 @dataclass(frozen=True)
-class PointToPlaneMetric:
+class PointToPlaneMetric(Metric):
     """``sum w (n_q . (R p + t - q))^2`` (Chen and Medioni 1992; linearised by Low 2004)."""
 
-    solvers = ITERATIVE
     needs_source_normals = False
     needs_target_normals = True
     needs_covariances = False
@@ -96,7 +116,7 @@ class PointToPlaneMetric:
 
 @METRICS.register('symmetric')
 @dataclass(frozen=True)
-class SymmetricMetric:
+class SymmetricMetric(Metric):
     """
     Symmetric objective ``sum w ((R p + t - q) . (R n_p + n_q))^2`` (Rusinkiewicz 2019).
 
@@ -104,7 +124,6 @@ class SymmetricMetric:
     composition; ``gauss_newton`` differentiates the residual exactly.
     """
 
-    solvers = ITERATIVE
     needs_source_normals = True
     needs_target_normals = True
     needs_covariances = False
@@ -127,7 +146,6 @@ class SymmetricMetric:
 
     def linearized_step(self, corr, w, planar: bool):
         """One solve of Eq. 9 in centred coordinates, composed as in the paper's Sec. 3.3."""
-        from .geometry import make_transform, so3_exp
         p, q = corr.source_points, corr.target_points
         sw = max(float(w.sum()), 1e-300)
         pc, qc = (w @ p) / sw, (w @ q) / sw
@@ -157,7 +175,7 @@ def _oriented_sum(ns, nt):
 
 @METRICS.register('plane_to_plane')
 @dataclass(frozen=True)
-class PlaneToPlaneMetric:
+class PlaneToPlaneMetric(Metric):
     """
     Generalized ICP (Segal, Haehnel and Thrun 2009).
 
@@ -165,7 +183,6 @@ class PlaneToPlaneMetric:
     covariances are plane-like (Sec. III.B).
     """
 
-    solvers = ITERATIVE
     needs_source_normals = False
     needs_target_normals = False
     needs_covariances = True
@@ -207,25 +224,3 @@ def inv3_symmetric(A: FloatArray) -> FloatArray:
     out[:, 1, 0], out[:, 1, 1], out[:, 1, 2] = c01, c11, c12
     out[:, 2, 0], out[:, 2, 1], out[:, 2, 2] = c02, c12, c22
     return out / det[:, None, None]
-
-
-PLANAR_IDX = np.array([2, 3, 4])   # rz, tx, ty
-
-
-def solve_normal_equations(H: FloatArray, g: FloatArray, planar: bool) -> FloatArray:
-    """Solve ``H x = -g`` (6-DoF or the planar rz, tx, ty block) robustly."""
-    x = np.zeros(6)
-    if planar:
-        Hs, gs = H[np.ix_(PLANAR_IDX, PLANAR_IDX)], g[PLANAR_IDX]
-    else:
-        Hs, gs = H, g
-    damp = 1e-9 * max(float(np.trace(Hs)), 1e-300)
-    try:
-        sol = np.linalg.solve(Hs + damp * np.eye(len(gs)), -gs)
-    except np.linalg.LinAlgError:
-        sol = np.linalg.lstsq(Hs, -gs, rcond=None)[0]
-    if planar:
-        x[PLANAR_IDX] = sol
-    else:
-        x = sol
-    return x

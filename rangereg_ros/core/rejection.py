@@ -9,22 +9,14 @@ Distance thresholds are multiplied by the schedule's level ``scale``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from .geometry import query_workers
+from .matching import TargetLevel
 from .registry import check_range, Registry
 from .types import BoolArray, Correspondences
-
-REJECTORS: Registry['Rejector'] = Registry('rejection')
-
-
-class Rejector(Protocol):
-    name: str
-
-    def __call__(self, corr: Correspondences, ctx: 'RejectionContext') -> BoolArray: ...
 
 
 @dataclass
@@ -32,24 +24,46 @@ class RejectionContext:
     """
     What rejectors may need besides the pairs.
 
-    The level scale, the sampled source (transformed) for reciprocity, and the prepared target
-    for boundaries.
+    The level scale, the sampled source (transformed) for reciprocity, the prepared target
+    level for boundaries, and the registration's resolution [m].
     """
 
     scale: float
     source: np.ndarray
-    target: object
+    target: TargetLevel
     resolution: float = 0.0
 
 
-class _Checked:
+class Rejector:
+    """
+    A rejection variant: the stage's interface and the defaults of its capabilities.
+
+    ``needs_source_normals`` asks the loop to attach source (and target) normals to the
+    pairs. ``gate(resolution, scale)`` is the largest pair distance the rejector can keep at
+    a level [m]; the matcher's search stops at the smallest gate of the configured
+    rejectors, so a rejector that declares one must reject every pair beyond it.
+    """
+
+    name: str
+    needs_source_normals = False
+
     def __post_init__(self) -> None:
         check_range(f'rejection.{self.name}', self)
+
+    def __call__(self, corr: Correspondences, ctx: RejectionContext) -> BoolArray:
+        raise NotImplementedError
+
+    def gate(self, resolution: float, scale: float) -> float:
+        """Return the largest pair distance this rejector keeps [m] (``np.inf``: no bound)."""
+        return np.inf
+
+
+REJECTORS: Registry[Rejector] = Registry('rejection')
 
 
 @REJECTORS.register('max_distance')
 @dataclass(frozen=True)
-class MaxDistanceRejector(_Checked):
+class MaxDistanceRejector(Rejector):
     """
     Pairs farther apart than a gate (Zhang 1994's fixed distance threshold).
 
@@ -73,7 +87,7 @@ class MaxDistanceRejector(_Checked):
 
 @REJECTORS.register('trimmed')
 @dataclass(frozen=True)
-class TrimmedRejector(_Checked):
+class TrimmedRejector(Rejector):
     """Keep the ``ratio`` fraction of pairs with the smallest distances (Chetverikov 2002)."""
 
     ratio: float = field(default=0.9, metadata={'doc': 'fraction kept', 'range': (0.01, 1.0)})
@@ -86,7 +100,7 @@ class TrimmedRejector(_Checked):
 
 @REJECTORS.register('sigma')
 @dataclass(frozen=True)
-class SigmaRejector(_Checked):
+class SigmaRejector(Rejector):
     """Pairs farther than ``k`` standard deviations above the mean distance (Masuda 1996)."""
 
     k: float = field(default=2.5, metadata={'doc': 'standard deviations', 'range': (0.0, None)})
@@ -100,7 +114,7 @@ class SigmaRejector(_Checked):
 
 @REJECTORS.register('median')
 @dataclass(frozen=True)
-class MedianRejector(_Checked):
+class MedianRejector(Rejector):
     """Pairs farther than ``factor`` times the median distance (Diebel et al. 2004)."""
 
     factor: float = field(default=3.0, metadata={'doc': 'multiple of the median distance',
@@ -115,8 +129,10 @@ class MedianRejector(_Checked):
 
 @REJECTORS.register('normal_angle')
 @dataclass(frozen=True)
-class NormalAngleRejector(_Checked):
+class NormalAngleRejector(Rejector):
     """Pairs whose normals differ by more than ``max_angle`` (Zhang 1994; Pulli 1999)."""
+
+    needs_source_normals = True
 
     max_angle: float = field(default=0.785, metadata={'doc': 'largest normal angle [rad]',
                                                       'range': (0.0, 3.1416)})
@@ -130,7 +146,7 @@ class NormalAngleRejector(_Checked):
 
 @REJECTORS.register('boundary')
 @dataclass(frozen=True)
-class BoundaryRejector(_Checked):
+class BoundaryRejector(Rejector):
     """
     Rejects pairs whose target point lies on the target's border (Turk and Levoy 1994).
 
@@ -151,7 +167,7 @@ class BoundaryRejector(_Checked):
 
 @REJECTORS.register('one_to_one')
 @dataclass(frozen=True)
-class OneToOneRejector(_Checked):
+class OneToOneRejector(Rejector):
     """
     Keeps reciprocal pairs only (Pajdla and Van Gool 1995's reciprocal correspondence).
 
@@ -168,7 +184,7 @@ class OneToOneRejector(_Checked):
 
 @REJECTORS.register('inconsistent_pairs')
 @dataclass(frozen=True)
-class InconsistentPairsRejector(_Checked):
+class InconsistentPairsRejector(Rejector):
     """
     Pairs inconsistent with their neighbours (Dorai, Wang, Jain and Johnson 1998).
 

@@ -2,43 +2,70 @@
 Stage 1 of Rusinkiewicz-Levoy (2001): selecting the points that take part.
 
 Every sampler maps a cloud (points, optional normals) to the indices it keeps; ``scale``
-is the coarse-to-fine schedule's multiplier of metric sizes (voxel edge).
+is the coarse-to-fine schedule's multiplier of metric sizes (voxel edge). What the ICP
+loop must do around a sampler is declared on :class:`Sampler`, not inferred from names.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Optional, Protocol
+from typing import Optional
 
 import numpy as np
 
-from .voxel import voxel_downsample
 from .registry import check_range, Registry
 from .types import IntArray, Normals, Points
+from .voxel import voxel_downsample, voxel_size_for_count
+
+AUTOMATIC_VOXELS = 8000   # occupied voxels that define the automatic resolution
 
 
-class Sampler(Protocol):
+class Sampler:
+    """
+    A sampling variant: the stage's interface and the defaults of its capabilities.
+
+    A variant's dataclass fields are its parameters; its class attributes declare what
+    the ICP loop must do around it:
+
+    - ``needs_normals``: selection reads normals (estimated from the full cloud when none
+      are given).
+    - ``dense``: the kept points form a regular cloud, so their local features are computed
+      from them (as small_gicp does); otherwise the features come from the full cloud,
+      because sparse samples leave irregular neighbourhoods.
+    - ``hierarchical``: a coarser level may be sampled from the finer level's kept points
+      (a voxel pyramid, built finest first).
+    """
+
     name: str
-    needs_normals: bool
+    needs_normals = False
+    dense = False
+    hierarchical = False
+
+    def __post_init__(self) -> None:
+        check_range(f'sampling.{self.name}', self)
 
     def __call__(self, points: Points, normals: Optional[Normals] = None,
-                 scale: float = 1.0, resolution: float = 0.0) -> IntArray: ...
+                 scale: float = 1.0, resolution: float = 0.0) -> IntArray:
+        raise NotImplementedError
+
+    def fixed_resolution(self) -> float:
+        """Return the registration length scale [m] this sampler fixes; 0 = automatic."""
+        return 0.0
+
+    def automatic_resolution(self, points: Points) -> float:
+        """Return the voxel edge [m] at which ``points`` occupy about 8000 voxels (0: fewer)."""
+        return voxel_size_for_count(points, AUTOMATIC_VOXELS)
 
 
 SAMPLERS: Registry[Sampler] = Registry('sampling')
 
 
-class _Checked:
-    needs_normals = False
-
-    def __post_init__(self) -> None:
-        check_range(f'sampling.{self.name}', self)
-
-
 @SAMPLERS.register('all')
 @dataclass(frozen=True)
-class AllSampler(_Checked):
+class AllSampler(Sampler):
     """Keep every point (Besl and McKay 1992)."""
+
+    dense = True
 
     def __call__(self, points, normals=None, scale=1.0, resolution=0.0):
         return np.arange(points.shape[0])
@@ -46,7 +73,7 @@ class AllSampler(_Checked):
 
 @SAMPLERS.register('uniform')
 @dataclass(frozen=True)
-class UniformSampler(_Checked):
+class UniformSampler(Sampler):
     """Every ``step``-th point in input order (Turk and Levoy 1994)."""
 
     step: int = field(default=4, metadata={'doc': 'keep every step-th point', 'range': (1, None)})
@@ -58,7 +85,7 @@ class UniformSampler(_Checked):
 
 @SAMPLERS.register('random')
 @dataclass(frozen=True)
-class RandomSampler(_Checked):
+class RandomSampler(Sampler):
     """A seeded random subset of ``ratio`` of the points (Masuda and Yokoya 1996)."""
 
     ratio: float = field(default=0.25, metadata={'doc': 'fraction kept', 'range': (0.0, 1.0)})
@@ -73,7 +100,7 @@ class RandomSampler(_Checked):
 
 @SAMPLERS.register('voxel')
 @dataclass(frozen=True)
-class VoxelSampler(_Checked):
+class VoxelSampler(Sampler):
     """
     One point per voxel (the point nearest the voxel centroid).
 
@@ -84,17 +111,25 @@ class VoxelSampler(_Checked):
 
     voxel_size: float = field(default=0.0, metadata={
         'doc': 'voxel edge [m], scaled by schedule.scales; 0 = automatic', 'range': (0.0, None)})
-    target_points: int = field(default=8000, metadata={
+    target_points: int = field(default=AUTOMATIC_VOXELS, metadata={
         'doc': 'automatic voxel size: about this many occupied voxels (raise for sparse '
                'outdoor scans, e.g. 20000)', 'range': (10, None)})
+    dense = True
+    hierarchical = True
 
     def __call__(self, points, normals=None, scale=1.0, resolution=0.0):
         return voxel_downsample(points, (self.voxel_size or resolution) * scale)
 
+    def fixed_resolution(self):
+        return float(self.voxel_size)
+
+    def automatic_resolution(self, points):
+        return voxel_size_for_count(points, self.target_points)
+
 
 @SAMPLERS.register('normal_space')
 @dataclass(frozen=True)
-class NormalSpaceSampler(_Checked):
+class NormalSpaceSampler(Sampler):
     """
     Normal-space sampling: spread samples evenly over buckets of normal direction.
 
@@ -134,7 +169,7 @@ class NormalSpaceSampler(_Checked):
 
 @SAMPLERS.register('covariance')
 @dataclass(frozen=True)
-class CovarianceSampler(_Checked):
+class CovarianceSampler(Sampler):
     """
     Stable sampling for point-to-plane ICP (Gelfand, Ikemoto, Rusinkiewicz, Levoy 2003).
 

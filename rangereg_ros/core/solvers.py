@@ -10,30 +10,66 @@ pairing, Low 2004) and ``gauss_newton`` (a Gauss-Newton step on SE(3) via the
 exponential map). In planar mode only (x, y, yaw) move.
 
 Every solver returns the update ``T_delta`` that moves the current (already transformed)
-source points onto their pairs: ``q ~ T_delta @ p``.
+source points onto their pairs: ``q ~ T_delta @ p``, and declares which metrics it can
+minimise (``supports``), so that a metric need not know the solvers by name.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol, Tuple
 
 import numpy as np
 
 from .geometry import make_transform, project_planar, se3_exp, skew
-from .metrics import solve_normal_equations
 from .registry import Registry
 from .types import FloatArray, Points, RegistrationError, Transform
 
-SOLVERS: Registry['Solver'] = Registry('solver')
+PLANAR_IDX = np.array([2, 3, 4])   # rz, tx, ty
 
 
-class Solver(Protocol):
+class Solver:
+    """
+    A minimiser of the error metric: the stage's interface and its declared kind.
+
+    ``closed_form``: the update is computed from the paired points alone, which is valid
+    for metrics whose minimum has that closed form (``Metric.closed_form``); otherwise the
+    solver iterates on the metric's Gauss-Newton system, which every metric provides.
+    ``planar``: the solver can restrict the update to (x, y, yaw) for ``dof: planar``.
+    """
+
     name: str
-    closed_form: bool
-    planar: bool
+    closed_form = False
+    planar = False
 
-    def step(self, metric, corr, w: FloatArray, planar: bool) -> Transform: ...
+    @classmethod
+    def supports(cls, metric) -> bool:
+        """Return whether this solver can minimise ``metric`` (a Metric class or instance)."""
+        return bool(metric.closed_form) or not cls.closed_form
+
+    def step(self, metric, corr, w: FloatArray, planar: bool) -> Transform:
+        raise NotImplementedError
+
+
+SOLVERS: Registry[Solver] = Registry('solver')
+
+
+def solve_normal_equations(H: FloatArray, g: FloatArray, planar: bool) -> FloatArray:
+    """Solve ``H x = -g`` (6-DoF or the planar rz, tx, ty block) robustly."""
+    x = np.zeros(6)
+    if planar:
+        Hs, gs = H[np.ix_(PLANAR_IDX, PLANAR_IDX)], g[PLANAR_IDX]
+    else:
+        Hs, gs = H, g
+    damp = 1e-9 * max(float(np.trace(Hs)), 1e-300)
+    try:
+        sol = np.linalg.solve(Hs + damp * np.eye(len(gs)), -gs)
+    except np.linalg.LinAlgError:
+        sol = np.linalg.lstsq(Hs, -gs, rcond=None)[0]
+    if planar:
+        x[PLANAR_IDX] = sol
+    else:
+        x = sol
+    return x
 
 
 def _centred(p: Points, q: Points, w: FloatArray):
@@ -46,7 +82,7 @@ def _centred(p: Points, q: Points, w: FloatArray):
     return p - pc, q - qc, pc, qc
 
 
-class _ClosedForm:
+class _ClosedForm(Solver):
     closed_form = True
     planar = True
 
@@ -227,7 +263,7 @@ def _W(v: FloatArray) -> FloatArray:
 
 @SOLVERS.register('linearized')
 @dataclass(frozen=True)
-class LinearizedSolver:
+class LinearizedSolver(Solver):
     """
     Linearized rotation (Low 2004): one linear least-squares solve per pairing.
 
@@ -251,7 +287,7 @@ class LinearizedSolver:
 
 @SOLVERS.register('gauss_newton')
 @dataclass(frozen=True)
-class GaussNewtonSolver:
+class GaussNewtonSolver(Solver):
     """A Gauss-Newton step on SE(3): ``T_delta = exp(dxi)``, ``H dxi = -g``."""
 
     closed_form = False
@@ -268,7 +304,3 @@ def closed_form_solve(name: str, p: Points, q: Points, w=None, planar=False) -> 
     if not solver.closed_form:
         raise ValueError(f'{name} is not a closed-form solver')
     return solver.solve(p, q, w, planar)
-
-
-def _unused() -> Tuple:  # pragma: no cover - keeps the Protocol import used by linters
-    return (Protocol,)

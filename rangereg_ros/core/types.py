@@ -49,8 +49,6 @@ class Correspondences:
     target_normals: Optional[Normals] = None
     source_cov: Optional[FloatArray] = None     # (K, 3, 3), plane_to_plane only
     target_cov: Optional[FloatArray] = None
-    target_curvature: Optional[FloatArray] = None
-    target_boundary: Optional[BoolArray] = None
 
     def __len__(self) -> int:
         return int(self.source_idx.shape[0])
@@ -65,9 +63,7 @@ class Correspondences:
             target_points=self.target_points[mask_or_idx],
             distances=self.distances[mask_or_idx],
             source_normals=take(self.source_normals), target_normals=take(self.target_normals),
-            source_cov=take(self.source_cov), target_cov=take(self.target_cov),
-            target_curvature=take(self.target_curvature),
-            target_boundary=take(self.target_boundary))
+            source_cov=take(self.source_cov), target_cov=take(self.target_cov))
 
 
 def as_points(array, name: str = 'points', allow_2d: bool = True) -> Points:

@@ -11,31 +11,38 @@ sigma = 1.4826 MAD).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 
 from .registry import check_range, Registry
 from .types import Correspondences, FloatArray
 
-WEIGHTERS: Registry['Weighter'] = Registry('weighting')
 
+class Weighter:
+    """
+    A weighting variant: the stage's interface and the defaults of its capabilities.
 
-class Weighter(Protocol):
+    ``needs_source_normals`` asks the loop to attach source (and target) normals to the
+    pairs; ``max_distance`` is the search gate of the level [m] (``np.inf``: none).
+    """
+
     name: str
+    needs_source_normals = False
 
-    def __call__(self, corr: Correspondences, residuals: FloatArray,
-                 max_distance: float) -> FloatArray: ...
-
-
-class _Checked:
     def __post_init__(self) -> None:
         check_range(f'weighting.{self.name}', self)
+
+    def __call__(self, corr: Correspondences, residuals: FloatArray,
+                 max_distance: float) -> FloatArray:
+        raise NotImplementedError
+
+
+WEIGHTERS: Registry[Weighter] = Registry('weighting')
 
 
 @WEIGHTERS.register('constant')
 @dataclass(frozen=True)
-class ConstantWeighter(_Checked):
+class ConstantWeighter(Weighter):
     """Every pair weighs 1 (Besl and McKay 1992)."""
 
     def __call__(self, corr, residuals, max_distance):
@@ -44,7 +51,7 @@ class ConstantWeighter(_Checked):
 
 @WEIGHTERS.register('distance')
 @dataclass(frozen=True)
-class DistanceWeighter(_Checked):
+class DistanceWeighter(Weighter):
     """``w = 1 - d / d_max`` (Godin, Rioux and Baribeau 1994)."""
 
     max_distance: float = field(default=0.0, metadata={
@@ -58,8 +65,10 @@ class DistanceWeighter(_Checked):
 
 @WEIGHTERS.register('normal_compatibility')
 @dataclass(frozen=True)
-class NormalCompatibilityWeighter(_Checked):
+class NormalCompatibilityWeighter(Weighter):
     """``w = n_source . n_target`` clipped at 0 (Godin, Rioux and Baribeau 1994)."""
+
+    needs_source_normals = True
 
     def __call__(self, corr, residuals, max_distance):
         if corr.source_normals is None or corr.target_normals is None:
@@ -73,7 +82,7 @@ _EST_DOC = {'doc': 'fixed | mad (1.4826 x median absolute residual, re-estimated
             'choices': ('fixed', 'mad')}
 
 
-class _Robust(_Checked):
+class _Robust(Weighter):
     """Shared scale handling of the robust kernels."""
 
     def sigma(self, r: FloatArray) -> float:
