@@ -114,7 +114,7 @@ class ScanPipeline:
                             and self.registration_config.sampling_apply_to == 'source')
         m = self._reg.metric
         needs = bool(m.needs_target_normals or m.needs_covariances
-                     or self._reg._needs_source_features())
+                     or self._reg.needs_source_features)
         self.map = VoxelMap(self.config.local_map, keep_features=self.incremental and needs)
 
     def reconfigure(self, registration: RegistrationConfig, config: PipelineConfig) -> bool:
@@ -139,17 +139,14 @@ class ScanPipeline:
         return must_reset
 
     def _prepare_map_target(self, origin: np.ndarray) -> Any:
-        self._map_changes, self._target_size = 0, len(self.map)
-        return self._prepare_map_target_now(origin)
-
-    def _prepare_map_target_now(self, origin: np.ndarray) -> Any:
         """
-        Build the registration target for the local map.
+        Build the registration target for the local map and restart the change count.
 
         Incremental mode hands the map's kept features and its voxel edge to the core
         (which uses them as given: the target is not sampled) and features only the points
         that entered since the last scan, with the k-d tree the target built anyway.
         """
+        self._map_changes, self._target_size = 0, len(self.map)
         if not self.incremental:
             return self._reg.prepare_target(self.map.points)
         edge = self.config.local_map.voxel_size
