@@ -1,14 +1,15 @@
-"""Shared benchmark helpers: the shared real data, initial-guess perturbations, timing."""
+"""Shared benchmark helpers: the shared real data, initial-guess perturbations, errors."""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
-import resource
-import time
 import warnings
 
 import numpy as np
+from rangereg_ros.core.geometry import invert, transform_error, transform_points
+from rangereg_ros.core.io import read_points as rr_read
+from rangereg_ros.eval.datasets import read_bun_conf
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
@@ -29,7 +30,6 @@ def read_points(path: Path) -> np.ndarray:
         return np.load(cached)
     with warnings.catch_warnings():
         warnings.simplefilter('ignore')
-        from rangereg_ros.core.io import read_points as rr_read
         pts = np.asarray(rr_read(path), dtype=np.float64)
     np.save(cached, pts)
     return pts
@@ -37,7 +37,6 @@ def read_points(path: Path) -> np.ndarray:
 
 def bunny():
     """Return (scans by name, T_world_scan by name) of the Stanford bunny."""
-    from rangereg_ros.eval.datasets import read_bun_conf
     poses = read_bun_conf(BUNNY / 'bun.conf')
     return {n: read_points(BUNNY / f'{n}.ply') for n in BUNNY_SCANS}, poses
 
@@ -55,7 +54,6 @@ def bunny_pairs(scans, poses, min_overlap: float = 0.3):
     Each pair is (target, source, T_target_source, overlap); the earlier scan of the list is
     the target.
     """
-    from rangereg_ros.core.geometry import invert, transform_points
     out = []
     for i, a in enumerate(BUNNY_SCANS):
         for b in BUNNY_SCANS[i + 1:]:
@@ -89,16 +87,5 @@ def perturb(T_target_source, source, angle_deg, shift_m, seed):
 
 def errors(T, T_ref):
     """Return (translation error [m], rotation error [deg])."""
-    E = np.linalg.inv(T_ref) @ T
-    return float(np.linalg.norm(E[:3, 3])), float(np.degrees(
-        np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1))))
-
-
-def timed(fn, *args, **kw):
-    t = time.perf_counter()
-    out = fn(*args, **kw)
-    return out, time.perf_counter() - t
-
-
-def peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    et, er = transform_error(T, T_ref)
+    return et, float(np.degrees(er))

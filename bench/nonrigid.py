@@ -13,8 +13,9 @@ All methods run in this process on the same data with one BLAS thread each. ``no
 the error of no motion at all (the before points themselves), a reference floor-or-ceiling:
 on the face cases most of the surface does not move.
 
-Run:  /work/benchvenv/bin/python bench/nonrigid.py [--quick] [--points N] [--png FILE]
+Run:  .venv-bench/bin/python bench/nonrigid.py [--quick] [--points N] [--png FILE]
       [--cases bending,smile,open_mouth,real] [--methods full,small_def,pycpd,none]
+(``make bench-venv`` installs the pycpd peer.)
 """
 
 from __future__ import annotations
@@ -35,11 +36,13 @@ import numpy as np  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-DATA = REPO.parent / 'shared' / 'data' / 'cpd_nonrigid_probreg'
 
+from common import DATA as SHARED_DATA  # noqa: E402
 from rangereg_ros.core.config import load_config  # noqa: E402
 from rangereg_ros.core.icp import register  # noqa: E402
 from rangereg_ros.core.nonrigid import NonrigidMotion  # noqa: E402
+
+DATA = SHARED_DATA / 'cpd_nonrigid_probreg'
 
 
 # --------------------------------------------------------------------------- deformations
@@ -106,7 +109,7 @@ def run_ours(method):
 
 
 def run_cpd(before, after, **_):
-    from pycpd import DeformableRegistration
+    from pycpd import DeformableRegistration  # optional peer, only for the pycpd rows
     mu = before.mean(axis=0)
     s = float(np.sqrt(np.mean(np.sum((before - mu) ** 2, axis=1))))
     reg = DeformableRegistration(X=(after - mu) / s, Y=(before - mu) / s, alpha=2.0, beta=2.0)
@@ -213,7 +216,7 @@ def main(argv=None):
 
 
 def _plot(rows, path):
-    import matplotlib
+    import matplotlib  # optional heavy dependency, only for the figure
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
     cases_ = ['bending', 'smile', 'open_mouth']

@@ -19,6 +19,8 @@ import zlib
 import time
 
 import numpy as np
+from rangereg_ros.core.config import load_config
+from rangereg_ros.core.icp import Registration
 
 from common import bunny, bunny_pairs, errors, perturb
 
@@ -26,8 +28,6 @@ VOXEL, GATE = 0.001, 0.005
 
 
 def ours(preset, overrides=None):
-    from rangereg_ros.core.config import load_config
-    from rangereg_ros.core.icp import Registration
     reg = Registration(load_config(preset, overrides or {}))
 
     def run(target, source, init):
@@ -36,7 +36,7 @@ def ours(preset, overrides=None):
 
 
 def small_gicp_method(kind):
-    import small_gicp
+    import small_gicp  # optional peer (make bench-venv); methods() skips it when missing
 
     def run(target, source, init):
         res = small_gicp.align(target, source, init_T_target_source=init,
@@ -47,7 +47,7 @@ def small_gicp_method(kind):
 
 
 def open3d_method(kind):
-    import open3d as o3d
+    import open3d as o3d  # optional peer (make bench-venv); methods() skips it when missing
     reg = o3d.pipelines.registration
 
     def run(target, source, init):

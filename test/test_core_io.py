@@ -6,9 +6,12 @@ import struct
 import warnings
 
 import numpy as np
+import plyfile
 import pytest
+from scipy.spatial import ConvexHull
 
 from rangereg_ros.core import _lzf, io
+from rangereg_ros.core.geometry import make_transform, so3_exp
 from rangereg_ros.core.models import ImplicitSurface, PointSet, TriangleMesh
 from rangereg_ros.core.types import FileFormatError
 
@@ -29,7 +32,6 @@ def test_io_reads_bunny_scan_with_range_grid():
     np.testing.assert_allclose(cloud.points.max(0), [0.0610, 0.1879, 0.0587], atol=1e-4)
     assert cloud.faces is None and cloud.dropped == 0
     # the same vertices as plyfile gives (which parses every element, range_grid included)
-    import plyfile
     with warnings.catch_warnings():
         warnings.simplefilter('ignore')
         ref = plyfile.PlyData.read(str(BUNNY / 'bun090.ply'))['vertex']
@@ -269,7 +271,6 @@ def test_io_obj_round_trip_and_polygon_forms(tmp_path):
 def test_io_stl_round_trip(tmp_path, binary):
     mesh = ImplicitSurface.sphere(radius=1.0)
     # an icosahedron-like closed mesh from a convex hull of sphere samples
-    from scipy.spatial import ConvexHull
     pts = mesh.sample_points(0.3)
     hull = ConvexHull(pts)
     path = tmp_path / 's.stl'
@@ -284,7 +285,6 @@ def test_io_stl_round_trip(tmp_path, binary):
 
 
 def test_io_transform_round_trip_and_3x4(tmp_path):
-    from rangereg_ros.core.geometry import make_transform, so3_exp
     T = make_transform(so3_exp(np.array([0.1, -0.4, 0.2])), [1.5, -2.0, 0.25])
     io.write_transform(tmp_path / 't.txt', T)
     np.testing.assert_array_equal(io.read_transform(tmp_path / 't.txt'), T)

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
 from rangereg_ros.core import models as M
+from rangereg_ros.core.io import read_mesh
 
 from conftest import DATA_DIR
 MESH = DATA_DIR / 'stanford_bunny_scans' / 'reconstruction' / 'bun_zipper_res2.ply'
@@ -160,7 +160,6 @@ def test_models_polyline_segment_list_closed_polygon_normals():
 
 @pytest.fixture(scope='module')
 def bunny_mesh():
-    from rangereg_ros.core.io import read_mesh
     return read_mesh(MESH)
 
 

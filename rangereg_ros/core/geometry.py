@@ -18,8 +18,8 @@ def query_workers(n_queries: int, k: int = 1) -> int:
     """
     Choose the number of threads for a k-d tree query.
 
-    One below ~8000 point-neighbour lookups, where starting threads costs more than it saves
-    (measured on 2 cores), else all.
+    One below ``PARALLEL_QUERY_MIN`` point-neighbour lookups, where starting and joining the
+    worker threads costs more than the query they would share, else all.
     """
     return -1 if n_queries * k >= PARALLEL_QUERY_MIN else 1
 
@@ -116,7 +116,6 @@ def so3_exp(w: FloatArray) -> FloatArray:
 
 def so3_log(R: FloatArray) -> FloatArray:
     """Rotation matrix -> rotation vector (3,)."""
-    from scipy.spatial.transform import Rotation
     return Rotation.from_matrix(R).as_rotvec()
 
 

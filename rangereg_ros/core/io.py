@@ -23,6 +23,7 @@ from typing import Any, Dict, List, Optional, Tuple, Union
 import warnings
 
 import numpy as np
+import plyfile
 
 from . import _lzf
 from .models import is_primitive_spec, Model, parse_primitive_spec, PointSet, TriangleMesh
@@ -185,7 +186,8 @@ def _read_ply_ascii_fast(path: Path, raw: bytes, keep_invalid: bool) -> Optional
     Applies when the vertex element comes first with scalar properties only and is followed
     by at most a face element with one ``vertex_indices`` list; later elements (such as the
     Stanford scans' ``range_grid``) are not needed and are skipped. plyfile parses every
-    element line by line, which takes seconds on those scans.
+    element of an ASCII file line by line in Python; here the vertex block is split and
+    converted by numpy in one pass.
     """
     end = raw.find(b'end_header')
     if not raw.startswith(b'ply') or end < 0:
@@ -221,9 +223,6 @@ def _read_ply_ascii_fast(path: Path, raw: bytes, keep_invalid: bool) -> Optional
         nf = elements[1][1]
     body = raw[raw.find(b'\n', end) + 1:]
     lines = body.split(b'\n', nv + nf)
-    if len(lines) < nv + nf or (len(lines) == nv + nf and nf == 0 and not lines[-1].strip()):
-        # a short file: let the checks below name what is missing
-        pass
     vlines = lines[:nv]
     names = [pr[1] for pr in vprops]
     tokens = b' '.join(vlines).split()
@@ -268,7 +267,6 @@ def _read_ply_ascii_fast(path: Path, raw: bytes, keep_invalid: bool) -> Optional
 
 
 def _read_ply(path: Path, keep_invalid: bool) -> Cloud:
-    import plyfile
     with open(path, 'rb') as fh:
         raw = fh.read()
     if not raw:
@@ -320,7 +318,6 @@ def write_ply(path: PathLike, points, fields: Optional[Dict[str, np.ndarray]] = 
     ``binary`` selects binary (``byte_order`` '<' little or '>' big endian) or ASCII;
     ``dtype`` is the coordinate type ('float32' or 'float64').
     """
-    import plyfile
     pts = _points_for_write(points)
     fdt = np.dtype(dtype)
     cols = [('x', fdt, pts[:, 0]), ('y', fdt, pts[:, 1]), ('z', fdt, pts[:, 2])]

@@ -76,7 +76,9 @@ from scipy import linalg
 from scipy.spatial import cKDTree
 
 from .config import coerce_value
+from .icp import register
 from .registry import check_range
+from .solvers import closed_form_solve
 from .surface import principal_frames
 from .types import ConfigError, FloatArray, IntArray, Points, RegistrationError
 
@@ -898,19 +900,8 @@ def _farthest_points(x: FloatArray, m: int, rng: np.random.Generator) -> IntArra
 
 
 def _prealign(before: Points, after: Points, pairs: Optional[IntArray]) -> FloatArray:
-    """T_after_before by the core ICP (or by Kabsch/Umeyama on known pairs)."""
+    """T_after_before by the core ICP (or by the closed-form SVD solver on known pairs)."""
     if pairs is not None:
-        src, dst = before[pairs[:, 0]], after[pairs[:, 1]]
-        ms, md = src.mean(axis=0), dst.mean(axis=0)
-        U, _, Vt = np.linalg.svd((src - ms).T @ (dst - md))
-        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-        R = Vt.T @ D @ U.T
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = R, md - R @ ms
-        return T
-    try:
-        from .icp import register
-    except ImportError as err:
-        raise RegistrationError(f'prealign needs rangereg_ros.core.icp ({err})') from None
+        return closed_form_solve('svd', before[pairs[:, 0]], after[pairs[:, 1]])
     result = register(before, after)
     return np.asarray(result.T_target_source, dtype=np.float64)

@@ -21,6 +21,7 @@ class KissIcpCrosscheck:
     def __init__(self, max_range: float = 100.0, min_range: float = 0.0,
                  voxel_size: Optional[float] = None, deskew: bool = False) -> None:
         try:
+            # optional heavy dependency (kiss-icp and its compiled core): only the cross-check
             from kiss_icp.config import load_config as kiss_load_config
             from kiss_icp.kiss_icp import KissICP
         except ImportError as err:

@@ -16,8 +16,9 @@ def read_bun_conf(path) -> Dict[str, Transform]:
     Scan -> world poses ``T_world_scan`` from a Stanford ``bun.conf``.
 
     The file's ``bmesh f tx ty tz qx qy qz qw`` lines map a scan point as
-    ``p_world = R(q)^T p + t`` (the verified convention of the shared data's PROVENANCE.md;
-    the naive ``R(q) p + t`` is wrong for the rotated scans).
+    ``p_world = R(q)^T p + t`` (equivalently ``R(q')`` with ``qw`` negated): the file stores
+    the inverse rotation, and the naive ``R(q) p + t`` misaligns every scan that is rotated
+    against the world frame (the frame of ``bun000``).
     """
     poses: Dict[str, Transform] = {}
     for lineno, line in enumerate(Path(path).read_text().splitlines(), 1):

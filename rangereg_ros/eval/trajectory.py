@@ -435,12 +435,6 @@ def evaluate(est: Trajectory, gt: Trajectory, max_diff: float = 0.02,
         stamps=stamps, errors_aligned=e_al, errors_unaligned=e_un, est_aligned=moved, gt=Q)
 
 
-def relative_to_first(poses: np.ndarray) -> np.ndarray:
-    """Poses re-expressed in the frame of the first one (``T_0^-1 T_k``)."""
-    poses = np.asarray(poses, dtype=float)
-    return np.einsum('ij,njk->nik', invert(poses[0]), poses)
-
-
 def deviation(P: np.ndarray, Q: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     """Per-pose translation (m) and rotation (rad) difference of two pose lists."""
     E = np.einsum('nij,njk->nik', invert(np.asarray(Q)), np.asarray(P))

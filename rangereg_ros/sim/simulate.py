@@ -41,6 +41,24 @@ _CHUNK = 2048
 # Scene
 # --------------------------------------------------------------------------------------------
 
+def _nearest_hits(t: np.ndarray, best: np.ndarray
+                  ) -> Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """
+    Return the rays whose nearest primitive beats the best hit so far.
+
+    ``t`` (N, M) holds the hit distance of each ray with each of M candidates (inf: none).
+    Returns (rays, candidate index, distance) of the rays that hit something nearer than
+    ``best`` (N,), or None when no ray does.
+    """
+    j = np.argmin(t, axis=1)
+    rows = np.arange(t.shape[0])
+    tj = t[rows, j]
+    hit = tj < best
+    if not hit.any():
+        return None
+    return rows[hit], j[hit], tj[hit]
+
+
 @dataclass
 class Scene:
     """
@@ -183,13 +201,10 @@ class Scene:
         tmax = tfar.min(axis=-1)
         t = np.where(tmin > _EPS, tmin, tmax)
         t = np.where((tmax >= np.maximum(tmin, _EPS)) & (t > _EPS), t, np.inf)
-        j = np.argmin(t, axis=1)
-        rows = np.arange(t.shape[0])
-        tj = t[rows, j]
-        hit = tj < best
-        if not hit.any():
+        nearest = _nearest_hits(t, best)
+        if nearest is None:
             return
-        rows, j = rows[hit], j[hit]
+        rows, j, tj = nearest
         inside = tmin[rows, j] <= _EPS
         axis = np.where(inside, np.argmin(tfar[rows, j], axis=-1),
                         np.argmax(tnear[rows, j], axis=-1))
@@ -200,7 +215,7 @@ class Scene:
         cm, sm = np.cos(self.box_yaw[m]), np.sin(self.box_yaw[m])
         nw = np.column_stack([cm * nl[:, 0] - sm * nl[:, 1], sm * nl[:, 0] + cm * nl[:, 1],
                               nl[:, 2]])
-        best[rows] = tj[hit]
+        best[rows] = tj
         normals[rows] = nw
         refl[rows] = self.box_refl[m]
 
@@ -229,14 +244,10 @@ class Scene:
                 ok = (tc > _EPS) & (xc * xc + yc * yc <= r * r)
                 t_caps = np.where(ok & (tc < t_caps), tc, t_caps)
         t = np.minimum(t_side, t_caps)
-        j = np.argmin(t, axis=1)
-        rows = np.arange(t.shape[0])
-        tj = t[rows, j]
-        hit = tj < best
-        if not hit.any():
+        nearest = _nearest_hits(t, best)
+        if nearest is None:
             return
-        rows, j = rows[hit], j[hit]
-        tj = tj[hit]
+        rows, j, tj = nearest
         on_side = t_side[rows, j] <= t_caps[rows, j]
         px = ox[rows, j] + tj * dx[rows, 0]
         py = oy[rows, j] + tj * dy[rows, 0]
