@@ -21,6 +21,7 @@ from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Tupl
 import numpy as np
 
 from rangereg_ros.core.types import ConfigError, FileFormatError, RegistrationError
+from rangereg_ros.odometry.node_config import node_configs
 
 
 @dataclass
@@ -104,22 +105,6 @@ def parse_sets(items: Iterable[str]) -> Dict[str, Any]:
         except yaml.YAMLError:
             out[k] = v
     return out
-
-
-def node_configs(preset: Optional[str] = None, overrides: Optional[Dict[str, Any]] = None):
-    """Build the ``Configs`` the scan_aligner node builds for ``preset`` and ``overrides``."""
-    from rangereg_ros.ros.parameters import ParameterSchema
-    from rangereg_ros.odometry import NODE_DEFAULT_PRESET
-    from rangereg_ros.ros.scan_aligner import NODE_SPECS
-    schema = ParameterSchema(preset or NODE_DEFAULT_PRESET, NODE_SPECS)
-    values = schema.defaults()
-    for k, v in (overrides or {}).items():
-        if k not in schema.by_name:
-            close = [n for n in schema.by_name if n.endswith(k.split('.')[-1])][:5]
-            hint = f' (did you mean {", ".join(close)}?)' if close else ''
-            raise ConfigError(f'unknown parameter {k!r}{hint}')
-        values[k] = v
-    return schema.build(values)
 
 
 # --------------------------------------------------------------------------------------------

@@ -7,6 +7,19 @@ The schema is a tree of sections. Stage sections (``sampling``, ``matching``,
 declared statically as ROS parameters (``sampling.voxel.voxel_size``). Plain sections
 (``convergence``, ``features``, ``schedule``) are dataclasses. Flat dotted names are
 identical in the dataclasses, the YAML files and the ROS parameters.
+
+Every dataclass section of every schema (these, the odometry pipeline's, the motion
+analysis') goes through the same three helpers: :func:`section_specs` (flat
+:class:`ParamSpec` list), :func:`section_dict` (YAML form) and :func:`replace_section`
+(coercion, unknown keys listing the known ones, range and choice checks, nested sections).
+
+Three different things are "defaults":
+
+- :func:`default_config`: the schema's built-in values, no preset read;
+- the ``default`` preset (:data:`DEFAULT_PRESET`, ``config/default.yaml``): what
+  :func:`load_config` and ``rangereg align`` use when no preset is named;
+- the node's preset (``rangereg_ros.odometry.NODE_DEFAULT_PRESET``, ``lidar_odometry``) and
+  ``config/node_default.yaml``, the node's parameter file built on it.
 """
 
 from __future__ import annotations
@@ -14,11 +27,17 @@ from __future__ import annotations
 import copy
 import dataclasses
 from dataclasses import dataclass, field
+import functools
 import os
 from pathlib import Path
+import sys
 import typing
 from typing import Any, Dict, List, Optional, Tuple
 
+import numpy as np
+import yaml
+
+from . import matching, metrics, rejection, sampling, solvers, weighting
 from .registry import check_range, Registry
 from .types import ConfigError
 
@@ -28,7 +47,7 @@ class ParamSpec:
     """One flat parameter of the schema: dotted name, Python type, default, doc, range."""
 
     name: str
-    type: type            # bool, int, float, str, list (of str) or 'float_list'
+    type: type            # bool, int, float, str or list (element_type gives the items)
     default: Any
     doc: str = ''
     range: Optional[Tuple[Any, Any]] = None
@@ -36,9 +55,13 @@ class ParamSpec:
     element_type: Optional[type] = None  # for lists
 
 
+@functools.lru_cache(maxsize=None)
+def _type_hints(cls: type) -> Dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
 def _field_type(cls: type, f: dataclasses.Field) -> Tuple[type, Optional[type]]:
-    hints = typing.get_type_hints(cls)
-    tp = hints[f.name]
+    tp = _type_hints(cls)[f.name]
     origin = typing.get_origin(tp)
     if origin is typing.Union:   # Optional[X]
         args = [a for a in typing.get_args(tp) if a is not type(None)]
@@ -52,7 +75,6 @@ def _field_type(cls: type, f: dataclasses.Field) -> Tuple[type, Optional[type]]:
 
 def coerce_value(name: str, value: Any, tp: type, elem: Optional[type] = None) -> Any:
     """Strictly coerce a YAML, CLI or ROS value to the declared type, or raise ConfigError."""
-    import numpy as np
     if tp is bool:
         if isinstance(value, (bool, np.bool_)):
             return bool(value)
@@ -98,37 +120,105 @@ def coerce_value(name: str, value: Any, tp: type, elem: Optional[type] = None) -
     return value
 
 
-def _dataclass_specs(prefix: str, obj: Any) -> List[ParamSpec]:
-    specs = []
+def plain_value(value: Any) -> Any:
+    """Plain Python form of a value: tuples and arrays (rclpy's included) become lists."""
+    if isinstance(value, (str, bytes, bool, int, float)) or value is None:
+        return value
+    if isinstance(value, dict):
+        return {k: plain_value(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [plain_value(v) for v in value]
+    try:
+        return list(value)
+    except TypeError:
+        return value
+
+
+# --------------------------------------------------------------------------- sections
+def _dotted(owner: str, name: Any) -> str:
+    return f'{owner}.{name}' if owner else str(name)
+
+
+def _is_section(value: Any) -> bool:
+    return dataclasses.is_dataclass(value) and not isinstance(value, type)
+
+
+def section_specs(owner: str, obj: Any) -> List[ParamSpec]:
+    """
+    Flat parameters of the dataclass section ``obj``, named ``<owner>.<field>``.
+
+    ``owner`` is the section's dotted name ('' at the top level). A field holding a dataclass
+    is a nested section (``<owner>.<field>.<subfield>``). A field's ``metadata`` gives its
+    ``doc``, ``range`` and ``choices``; the values of ``obj`` are the defaults.
+    """
+    specs: List[ParamSpec] = []
     for f in dataclasses.fields(obj):
-        if f.metadata.get('internal'):
+        value = getattr(obj, f.name)
+        name = _dotted(owner, f.name)
+        if _is_section(value):
+            specs += section_specs(name, value)
             continue
         tp, elem = _field_type(type(obj), f)
-        specs.append(ParamSpec(
-            name=f'{prefix}{f.name}', type=tp, default=getattr(obj, f.name),
-            doc=f.metadata.get('doc', ''), range=f.metadata.get('range'),
-            choices=tuple(f.metadata['choices']) if 'choices' in f.metadata else None,
-            element_type=elem))
+        choices = f.metadata.get('choices')
+        specs.append(ParamSpec(name, tp, value, f.metadata.get('doc', ''),
+                               f.metadata.get('range'),
+                               tuple(choices) if choices is not None else None, elem))
     return specs
 
 
-def _replace_dataclass(owner: str, obj: Any, values: Dict[str, Any]) -> Any:
-    names = {f.name: f for f in dataclasses.fields(obj) if not f.metadata.get('internal')}
-    unknown = set(values) - set(names)
+def section_dict(obj: Any) -> Dict[str, Any]:
+    """Nested plain dict (the YAML form) of the dataclass section ``obj``."""
+    return {f.name: (section_dict(getattr(obj, f.name)) if _is_section(getattr(obj, f.name))
+                     else plain_value(getattr(obj, f.name)))
+            for f in dataclasses.fields(obj)}
+
+
+def replace_section(owner: str, obj: Any, values: Any, title: str = '') -> Any:
+    """
+    Return a validated copy of the dataclass section ``obj`` with nested ``values`` applied.
+
+    Values are coerced to the declared field types; an unknown key raises ConfigError
+    ``unknown [<title> ]parameter(s) <owner>.<key>; known: <fields>``; a value outside its
+    ``range`` or ``choices`` raises ``<owner>.<key> must be in [lo, hi] | one of ...,
+    got <value>``. A field holding a dataclass is a nested section and takes a mapping.
+
+    Parameters
+    ----------
+    owner : str
+        Dotted name of the section ('' at the top level of a schema).
+    obj : dataclass instance
+        The section to start from.
+    values : dict
+        ``{field: value}``, nested for sub-sections.
+    title : str
+        Name of the schema in messages (``motion``, ``pipeline``); also names a top-level
+        section (``owner`` '') in errors of the dataclass' own checks.
+
+    """
+    where = owner or (f'{title} configuration' if title else 'configuration')
+    if not isinstance(values, dict):
+        raise ConfigError(f'{where} must be a mapping, got {values!r}')
+    fields = {f.name: f for f in dataclasses.fields(obj)}
+    unknown = sorted(set(values) - set(fields), key=str)
     if unknown:
-        listed = ', '.join(sorted(f'{owner}.{u}' for u in unknown))
-        raise ConfigError(f'unknown parameter(s) {listed}; '
-                          f'known: {", ".join(sorted(names)) or "none"}')
+        listed = ', '.join(_dotted(owner, u) for u in unknown)
+        kind = f'{title} ' if title else ''
+        raise ConfigError(f'unknown {kind}parameter(s) {listed}; '
+                          f'known: {", ".join(sorted(fields)) or "none"}')
     kw = {}
     for k, v in values.items():
-        tp, elem = _field_type(type(obj), names[k])
-        kw[k] = coerce_value(f'{owner}.{k}', v, tp, elem)
+        current = getattr(obj, k)
+        if _is_section(current):
+            kw[k] = replace_section(_dotted(owner, k), current, v, title)
+        else:
+            tp, elem = _field_type(type(obj), fields[k])
+            kw[k] = coerce_value(_dotted(owner, k), v, tp, elem)
     try:
         new = dataclasses.replace(obj, **kw)
     except ConfigError:
         raise
     except (TypeError, ValueError) as err:
-        raise ConfigError(f'{owner}: {err}') from None
+        raise ConfigError(f'{owner or title or type(obj).__name__}: {err}') from None
     check_range(owner, new)
     return new
 
@@ -173,15 +263,13 @@ class StageConfig:
                              f'{self.stage} variant: {", ".join(names)}', choices=tuple(names))
         out = [head]
         for n in names:
-            out += _dataclass_specs(f'{self.stage}.{n}.', self.options[n])
+            out += section_specs(f'{self.stage}.{n}', self.options[n])
         return out
 
     def to_dict(self) -> Dict[str, Any]:
         d: Dict[str, Any] = {self.key: list(self.method) if self.multiple else self.method}
         for n in self.registry.names():
-            vals = {f.name: _plain(getattr(self.options[n], f.name))
-                    for f in dataclasses.fields(self.options[n])
-                    if not f.metadata.get('internal')}
+            vals = section_dict(self.options[n])
             if vals:
                 d[n] = vals
         return d
@@ -194,9 +282,7 @@ class StageConfig:
                 tp = list if self.multiple else str
                 new.method = coerce_value(f'{self.stage}.{k}', v, tp, str)
             elif k in new.options:
-                if not isinstance(v, dict):
-                    raise ConfigError(f'{self.stage}.{k} must be a mapping of parameters')
-                new.options[k] = _replace_dataclass(f'{self.stage}.{k}', new.options[k], v)
+                new.options[k] = replace_section(f'{self.stage}.{k}', new.options[k], v)
             else:
                 alt = 'methods' if k == 'method' else ('method' if k == 'methods' else None)
                 hint = f' (did you mean {self.stage}.{alt}?)' if alt == self.key else ''
@@ -205,12 +291,6 @@ class StageConfig:
                     f'{", ".join(self.registry.names())}')
         new.validate()
         return new
-
-
-def _plain(v: Any) -> Any:
-    if isinstance(v, tuple):
-        return [_plain(x) for x in v]
-    return v
 
 
 @dataclass(frozen=True)
@@ -270,7 +350,6 @@ class RegistrationConfig:
     """
 
     def __init__(self) -> None:
-        from . import matching, metrics, rejection, sampling, solvers, weighting
         self.sampling = StageConfig('sampling', sampling.SAMPLERS, 'voxel')
         self.sampling_apply_to = 'both'
         self.matching = StageConfig('matching', matching.MATCHERS, 'closest_point')
@@ -324,7 +403,7 @@ class RegistrationConfig:
         out.append(ParamSpec('dof', str, self.dof, 'full (6-DoF) or planar (x, y, yaw)',
                              choices=_DOF))
         for sec in _SECTION_TYPES:
-            out += _dataclass_specs(f'{sec}.', getattr(self, sec))
+            out += section_specs(sec, getattr(self, sec))
         return out
 
     def to_dict(self) -> Dict[str, Any]:
@@ -336,13 +415,12 @@ class RegistrationConfig:
                              'rejection': self.rejection.to_dict(),
                              'metric': self.metric, 'solver': self.solver, 'dof': self.dof}
         for sec in _SECTION_TYPES:
-            d[sec] = {f.name: _plain(getattr(getattr(self, sec), f.name))
-                      for f in dataclasses.fields(getattr(self, sec))}
+            d[sec] = section_dict(getattr(self, sec))
         return d
 
     def flatten(self) -> Dict[str, Any]:
         """Flat ``{'dotted.name': value}`` view, the ROS parameter names."""
-        return {s.name: _plain(s.default) for s in self.specs()}
+        return {s.name: plain_value(s.default) for s in self.specs()}
 
     # ----------------------------------------------------------------- updates
     def updated(self, nested: Dict[str, Any]) -> 'RegistrationConfig':
@@ -364,9 +442,7 @@ class RegistrationConfig:
                     value = value['method']
                 setattr(new, key, coerce_value(key, value, str, None))
             elif key in _SECTION_TYPES:
-                if not isinstance(value, dict):
-                    raise ConfigError(f'{key} must be a mapping, got {value!r}')
-                setattr(new, key, _replace_dataclass(key, getattr(new, key), value))
+                setattr(new, key, replace_section(key, getattr(new, key), value))
             else:
                 raise ConfigError(
                     f'unknown configuration key {key!r}; known: sampling, matching, weighting, '
@@ -404,35 +480,54 @@ def unflatten(flat: Dict[str, Any]) -> Dict[str, Any]:
 
 
 # --------------------------------------------------------------------------- presets
+#: The registration preset used when none is named (:func:`load_config`, ``rangereg align``,
+#: ``Registration()``): ``config/default.yaml``. Not :func:`default_config` (the schema's own
+#: values, no file) and not the node's preset (``odometry.NODE_DEFAULT_PRESET``).
 DEFAULT_PRESET = 'default'
 
 
 def config_dirs() -> List[Path]:
     """Folders searched for presets: the source tree, then installed share folders."""
-    dirs = []
-    here = Path(__file__).resolve().parent.parent.parent / 'config'
-    dirs.append(here)
+    dirs = [Path(__file__).resolve().parent.parent.parent / 'config']
     env = os.environ.get('AMENT_PREFIX_PATH', '')
     for prefix in [p for p in env.split(os.pathsep) if p]:
         dirs.append(Path(prefix) / 'share' / 'rangereg_ros' / 'config')
-    import sys
     dirs.append(Path(sys.prefix) / 'share' / 'rangereg_ros' / 'config')
     return [d for d in dirs if d.is_dir()]
 
 
 def preset_names() -> List[str]:
-    """Names of the shipped presets (YAML files in config/ that hold a configuration)."""
-    names = set()
+    """Names of the shipped presets (``config/*.yaml`` except the node files ``node_*``)."""
+    return sorted({p.stem for d in config_dirs() for p in d.glob('*.yaml')
+                   if not p.stem.startswith('node_')})
+
+
+def resolve_preset(preset_or_path: Optional[str] = None) -> Path:
+    """
+    Return the YAML file of a preset name or path; raise ConfigError when there is none.
+
+    None or '' means :data:`DEFAULT_PRESET`. A name ending in ``.yaml``/``.yml`` or naming an
+    existing file is a path (``~`` expanded); any other name is looked up as
+    ``<name>.yaml`` in :func:`config_dirs`, in order. The one lookup of the core
+    (:func:`load_config`), the node and ``rangereg odometry``.
+    """
+    name = preset_or_path or DEFAULT_PRESET
+    path = Path(name).expanduser()
+    if path.suffix in ('.yaml', '.yml') or path.exists():
+        if not path.is_file():
+            state = 'is not a file' if path.exists() else 'does not exist'
+            raise ConfigError(f'configuration file {path} {state}')
+        return path
     for d in config_dirs():
-        for p in d.glob('*.yaml'):
-            if not p.stem.startswith('node_') and p.stem != 'fastdds':
-                names.add(p.stem)
-    return sorted(names)
+        cand = d / f'{name}.yaml'
+        if cand.is_file():
+            return cand
+    raise ConfigError(f'unknown preset {name!r}; presets: {", ".join(preset_names()) or "none"}'
+                      ' (or give a YAML file path)')
 
 
 def read_yaml_config(path: Path) -> Dict[str, Any]:
     """Read a YAML file, unwrapping one ``<node or /**>: ros__parameters:`` level."""
-    import yaml
     try:
         text = Path(path).read_text()
     except OSError as err:
@@ -461,25 +556,12 @@ def split_core_keys(params: Dict[str, Any]) -> Tuple[Dict[str, Any], Dict[str, A
 def load_config(preset_or_path: Optional[str] = None,
                 overrides: Optional[Dict[str, Any]] = None) -> RegistrationConfig:
     """
-    Load a preset by name or a YAML file, then apply flat dotted overrides.
+    Load a preset by name or a YAML file (:func:`resolve_preset`), then apply flat overrides.
 
     Keys outside the core schema (ROS-only keys such as ``reference``) are ignored here,
     so one file serves ``--params-file`` and the core.
     """
-    name = preset_or_path or DEFAULT_PRESET
-    path = Path(name)
-    if not (path.suffix in ('.yaml', '.yml') or path.exists()):
-        for d in config_dirs():
-            cand = d / f'{name}.yaml'
-            if cand.is_file():
-                path = cand
-                break
-        else:
-            raise ConfigError(f'unknown preset {name!r}; presets: {", ".join(preset_names())} '
-                              '(or give a YAML file path)')
-    if not path.is_file():
-        raise ConfigError(f'configuration file {path} does not exist')
-    core, _ = split_core_keys(read_yaml_config(path))
+    core, _ = split_core_keys(read_yaml_config(resolve_preset(preset_or_path)))
     cfg = RegistrationConfig().updated(core)
     if overrides:
         cfg = cfg.with_overrides(overrides)
@@ -487,5 +569,10 @@ def load_config(preset_or_path: Optional[str] = None,
 
 
 def default_config() -> RegistrationConfig:
-    """Return the schema's built-in defaults (not a preset)."""
+    """
+    Return the schema's built-in values: no preset is read.
+
+    ``load_config()`` instead reads the ``default`` preset (:data:`DEFAULT_PRESET`), whose
+    values differ; the node starts from its own preset (``odometry.NODE_DEFAULT_PRESET``).
+    """
     return RegistrationConfig().validate()

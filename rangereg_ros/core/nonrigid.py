@@ -68,14 +68,13 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 import time
-import typing
 from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 from scipy import linalg
 from scipy.spatial import cKDTree
 
-from .config import coerce_value
+from .config import ParamSpec, replace_section, section_dict, section_specs
 from .icp import register
 from .registry import check_range
 from .solvers import closed_form_solve
@@ -190,22 +189,12 @@ class MotionConfig:
 
     # --------------------------------------------------------------- schema helpers
     @classmethod
-    def specs(cls) -> List[Any]:
-        """Flat parameters ``motion.<field>`` as :class:`rangereg_ros.core.config.ParamSpec`."""
-        from .config import ParamSpec
-        default = cls()
-        hints = typing.get_type_hints(cls)
-        out = []
-        for f in dataclasses.fields(cls):
-            md = f.metadata
-            out.append(ParamSpec(
-                name=f'motion.{f.name}', type=hints[f.name], default=getattr(default, f.name),
-                doc=md.get('doc', ''), range=md.get('range'),
-                choices=tuple(md['choices']) if 'choices' in md else None))
-        return out
+    def specs(cls) -> List[ParamSpec]:
+        """Flat parameters ``motion.<field>`` with the schema defaults."""
+        return section_specs('motion', cls())
 
     def to_dict(self) -> Dict[str, Any]:
-        return dataclasses.asdict(self)
+        return section_dict(self)
 
     def flatten(self) -> Dict[str, Any]:
         """``{'motion.<field>': value}``, the ROS parameter names."""
@@ -229,20 +218,7 @@ class MotionConfig:
                 flat[k[len('motion.'):]] = v
             else:
                 flat[k] = v
-        hints = typing.get_type_hints(type(self))
-        names = {f.name for f in dataclasses.fields(self)}
-        unknown = sorted(set(flat) - names)
-        if unknown:
-            raise ConfigError(f'unknown motion parameter(s) '
-                              f'{", ".join("motion." + str(u) for u in unknown)}; known: '
-                              f'{", ".join(sorted(names))}')
-        kw = {k: coerce_value(f'motion.{k}', v, hints[k]) for k, v in flat.items()}
-        try:
-            return dataclasses.replace(self, **kw)
-        except (TypeError, ValueError) as err:
-            if isinstance(err, ConfigError):
-                raise
-            raise ConfigError(f'motion: {err}') from None
+        return replace_section('motion', self, flat, title='motion')
 
 
 # --------------------------------------------------------------------------- results

@@ -10,7 +10,10 @@ generated from these fields, so a variant's parameters are written once.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Dict, Generic, List, TypeVar
+import math
+import numbers
+from typing import (Any, Callable, Dict, Generic, List, Optional, Sequence, Tuple,
+                    TypeVar)
 
 from .types import ConfigError
 
@@ -69,19 +72,33 @@ class Registry(Generic[T]):
             raise ConfigError(f'{self.stage}.{name}: {err}') from None
 
 
+def check_value(name: str, value: Any, bounds: Optional[Tuple[Any, Any]] = None,
+                choices: Optional[Sequence[Any]] = None) -> None:
+    """
+    Check one value against inclusive ``bounds`` (lo, hi; None is open) and ``choices``.
+
+    Raises ConfigError naming ``name``, the valid range or choices and the value. A list or
+    tuple is checked element by element; NaN is outside every range. Every schema (stage
+    variants, configuration sections, the node's own parameters) checks values with this.
+    """
+    if isinstance(value, (list, tuple)):
+        for v in value:
+            check_value(name, v, bounds, choices)
+        return
+    if bounds is not None and isinstance(value, numbers.Real):
+        lo, hi = bounds
+        if (lo is not None and value < lo) or (hi is not None and value > hi) \
+                or (isinstance(value, float) and math.isnan(value)):
+            want = (f'in [{lo}, {hi}]' if lo is not None and hi is not None
+                    else f'>= {lo}' if lo is not None else f'<= {hi}')
+            raise ConfigError(f'{name} must be {want}, got {value!r}')
+    if choices is not None and value not in choices:
+        raise ConfigError(f'{name} must be one of {", ".join(map(str, choices))}, '
+                          f'got {value!r}')
+
+
 def check_range(owner: str, obj: Any) -> None:
-    """Validate every field of dataclass ``obj`` against its metadata range/choices."""
+    """Validate every field of dataclass ``obj`` against its metadata ``range``/``choices``."""
     for f in dataclasses.fields(obj):
-        value = getattr(obj, f.name)
-        rng = f.metadata.get('range')
-        if rng is not None and value is not None:
-            lo, hi = rng
-            if (lo is not None and value < lo) or (hi is not None and value > hi):
-                want = (f'in [{lo}, {hi}]' if lo is not None and hi is not None
-                        else f'>= {lo}' if lo is not None else f'<= {hi}')
-                raise ConfigError(f'{owner}.{f.name} must be {want}, got {value!r}')
-        choices = f.metadata.get('choices')
-        if choices is not None and value not in choices:
-            raise ConfigError(
-                f'{owner}.{f.name} must be one of {", ".join(map(str, choices))}, '
-                f'got {value!r}')
+        check_value(f'{owner}.{f.name}' if owner else f.name, getattr(obj, f.name),
+                    f.metadata.get('range'), f.metadata.get('choices'))

@@ -2,7 +2,8 @@
 The odometry pipeline's configuration: reference, filters, motion prior, local map bounds.
 
 Plain data (no ROS); the node declares every field as a ROS parameter with the same dotted
-name, and ``rangereg odometry --set`` takes the same names.
+name, and ``rangereg odometry --set`` takes the same names. Parsing and checks are the core's
+section helpers (:func:`rangereg_ros.core.config.replace_section`).
 """
 
 from __future__ import annotations
@@ -11,15 +12,17 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Tuple
 
-from rangereg_ros.core.config import _field_type, coerce_value, ParamSpec, unflatten
-from rangereg_ros.core.types import ConfigError
+from rangereg_ros.core.config import (ParamSpec, plain_value, replace_section, section_dict,
+                                      section_specs, unflatten)
 
 REFERENCES = ('previous', 'local_map', 'model')
 MOTION_PRIORS = ('constant_velocity', 'none')
 
 
-#: The registration preset of the node and of ``rangereg odometry`` when none is given
-#: (measured faster than ``default`` at no worse drift on LiDAR sequences: bench/odometry.py).
+#: The registration preset of the node and of ``rangereg odometry`` when no ``preset`` is
+#: given (``config/lidar_odometry.yaml``; bench/odometry.py compares it with ``default``).
+#: Not the core's ``DEFAULT_PRESET`` ('default', used by ``load_config()``/``rangereg align``)
+#: and not ``config/node_default.yaml``, the node's parameter file that selects this preset.
 NODE_DEFAULT_PRESET = 'lidar_odometry'
 
 
@@ -75,8 +78,7 @@ class PipelineConfig:
     initial_pose: Tuple[float, ...] = field(default=(0.0, 0.0, 0.0, 0.0, 0.0, 0.0), metadata={
         'doc': 'pose of the first scan in the odom (or model) frame: x y z [m] roll pitch yaw '
                '[rad]'})
-    local_map: LocalMapConfig = field(default_factory=LocalMapConfig,
-                                      metadata={'section': True})
+    local_map: LocalMapConfig = field(default_factory=LocalMapConfig)   # nested section
 
     def __post_init__(self) -> None:
         if len(self.initial_pose) != 6:
@@ -89,37 +91,15 @@ class PipelineConfig:
     # ------------------------------------------------------------------ schema
     def specs(self) -> List[ParamSpec]:
         """Every flat parameter (dotted names) with type, default, doc and range."""
-        out: List[ParamSpec] = []
-        for obj, prefix in ((self, ''), (self.local_map, 'local_map.')):
-            for f in dataclasses.fields(obj):
-                if f.metadata.get('section'):
-                    continue
-                tp, elem = _field_type(type(obj), f)
-                out.append(ParamSpec(
-                    name=prefix + f.name, type=tp, default=getattr(obj, f.name),
-                    doc=f.metadata.get('doc', ''), range=f.metadata.get('range'),
-                    choices=tuple(f.metadata['choices']) if 'choices' in f.metadata else None,
-                    element_type=elem))
-        return out
+        return section_specs('', self)
 
     def flatten(self) -> Dict[str, Any]:
         """Flat ``{'dotted.name': value}`` view (lists, not tuples)."""
-        return {s.name: list(s.default) if isinstance(s.default, tuple) else s.default
-                for s in self.specs()}
+        return {s.name: plain_value(s.default) for s in self.specs()}
 
     def updated(self, nested: Dict[str, Any]) -> 'PipelineConfig':
         """Return a validated copy with a nested dict (the YAML form) applied."""
-        if not isinstance(nested, dict):
-            raise ConfigError(f'pipeline configuration must be a mapping, got {nested!r}')
-        nested = dict(nested)
-        local = nested.pop('local_map', None)
-        new_local = self.local_map
-        if local is not None:
-            if not isinstance(local, dict):
-                raise ConfigError(f'local_map must be a mapping, got {local!r}')
-            new_local = _replace(LocalMapConfig, self.local_map, local, 'local_map.')
-        new = _replace(PipelineConfig, self, nested, '')
-        return dataclasses.replace(new, local_map=new_local)
+        return replace_section('', self, nested, title='pipeline')
 
     def with_overrides(self, flat: Dict[str, Any]) -> 'PipelineConfig':
         """Return a validated copy with flat dotted-name overrides applied."""
@@ -130,41 +110,10 @@ class PipelineConfig:
         return cls().updated(nested)
 
     def to_dict(self) -> Dict[str, Any]:
-        d = {k: v for k, v in self.flatten().items() if not k.startswith('local_map.')}
-        d['local_map'] = {k.split('.', 1)[1]: v for k, v in self.flatten().items()
-                          if k.startswith('local_map.')}
-        return d
+        """Nested plain dict (the YAML form)."""
+        return section_dict(self)
 
 
 def pipeline_keys() -> Tuple[str, ...]:
     """Top-level YAML keys that belong to :class:`PipelineConfig`."""
     return tuple(f.name for f in dataclasses.fields(PipelineConfig))
-
-
-def _replace(cls: type, obj: Any, values: Dict[str, Any], prefix: str) -> Any:
-    names = {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get('section')}
-    unknown = sorted(set(values) - set(names))
-    if unknown:
-        raise ConfigError(f'unknown parameter(s) {", ".join(prefix + u for u in unknown)}; '
-                          f'known: {", ".join(prefix + n for n in sorted(names))}')
-    kw = {}
-    for k, v in values.items():
-        tp, elem = _field_type(cls, names[k])
-        kw[k] = coerce_value(prefix + k, v, tp, elem)
-    try:
-        new = dataclasses.replace(obj, **kw)
-    except (TypeError, ValueError) as err:
-        raise ConfigError(f'{prefix or "pipeline: "}{err}') from None
-    for f in dataclasses.fields(new):
-        if f.metadata.get('section'):
-            continue
-        rng, choices = f.metadata.get('range'), f.metadata.get('choices')
-        value = getattr(new, f.name)
-        if rng is not None:
-            lo, hi = rng
-            if (lo is not None and value < lo) or (hi is not None and value > hi):
-                raise ConfigError(f'{prefix}{f.name} must be in [{lo}, {hi}], got {value!r}')
-        if choices is not None and value not in choices:
-            raise ConfigError(f'{prefix}{f.name} must be one of {", ".join(choices)}, '
-                              f'got {value!r}')
-    return new

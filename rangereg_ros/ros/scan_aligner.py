@@ -36,14 +36,14 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry, Path
 import numpy as np
-from rangereg_ros.core.config import ParamSpec
 from rangereg_ros.core.geometry import pose_from_xyzrpy, se3_log
+from rangereg_ros.core.nonrigid import analyze_motion
 from rangereg_ros.eval.crosscheck import KissIcpCrosscheck
 from rangereg_ros.odometry import guess_from_increment, NODE_DEFAULT_PRESET, ScanPipeline
 from rangereg_ros.core.types import ConfigError, RegistrationError
 from rangereg_ros import messages
-from rangereg_ros.ros.parameters import (Configs, current_values, declare_all, declare_preset,
-                                         ParameterSchema)
+from rangereg_ros.odometry.node_config import Configs, NODE_SPECS, ParameterSchema, READ_ONLY
+from rangereg_ros.ros.parameters import current_values, declare_all, declare_preset
 from rcl_interfaces.msg import SetParametersResult
 import rclpy
 from rclpy.node import Node
@@ -55,63 +55,9 @@ from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
-try:   # issue 5: nonrigid motion analysis (optional module of the core)
-    from rangereg_ros.core.nonrigid import analyze_motion
-except ImportError:   # pragma: no cover - depends on the checkout
-    analyze_motion = None
 
 NODE_NAME = 'scan_aligner'
 _OK, _WARN, _ERROR = 0, 1, 2   # DiagnosticStatus levels
-
-NODE_SPECS: List[ParamSpec] = [
-    ParamSpec('input', str, 'points', 'input message: points (sensor_msgs/PointCloud2 on '
-              'topic points) or laser_scan (sensor_msgs/LaserScan on topic scan)',
-              choices=('points', 'laser_scan')),
-    ParamSpec('odom_frame', str, 'odom', 'frame of the published poses'),
-    ParamSpec('sensor_frame', str, '', 'child frame used when a scan has an empty frame_id '
-              '(empty: sensor)'),
-    ParamSpec('qos.reliability', str, 'best_effort', 'input QoS reliability (sensor data QoS '
-              'is best_effort)', choices=('best_effort', 'reliable')),
-    ParamSpec('qos.depth', int, 5, 'input QoS history depth', range=(1, 1000)),
-    ParamSpec('max_input_points', int, 2000000, 'larger clouds are dropped',
-              range=(1, 100000000)),
-    ParamSpec('path.max_length', int, 5000, 'poses kept in ~/path', range=(1, 10000000)),
-    ParamSpec('save_map.path', str, 'rangereg_map.ply', 'PLY file written by ~/save_map'),
-    ParamSpec('initial_guess.topic', str, '', 'nav_msgs/Odometry topic (e.g. wheel odometry) '
-              'whose increments replace the motion prior; empty disables'),
-    ParamSpec('initial_guess.sensor_in_base', list, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
-              'sensor pose in the odometry child frame: x y z [m] roll pitch yaw [rad]',
-              element_type=float),
-    ParamSpec('initial_guess.max_age', float, 0.5, 'odometry older than this at the scan '
-              'stamp is ignored [s]', range=(0.0, 3600.0)),
-    ParamSpec('diagnostics.period', float, 1.0, 'minimum seconds between /diagnostics '
-              'messages (0: every scan)', range=(0.0, 3600.0)),
-    ParamSpec('diagnostics.warn_rmse', float, 0.2, 'WARN above this inlier RMSE [m]',
-              range=(0.0, None)),
-    ParamSpec('diagnostics.error_rmse', float, 1.0, 'ERROR above this inlier RMSE [m]',
-              range=(0.0, None)),
-    ParamSpec('diagnostics.warn_fitness', float, 0.5, 'WARN below this inlier fraction',
-              range=(0.0, 1.0)),
-    ParamSpec('diagnostics.error_fitness', float, 0.2, 'ERROR below this inlier fraction',
-              range=(0.0, 1.0)),
-    ParamSpec('crosscheck.kiss_icp', bool, False, 'run kiss-icp on the same scans and publish '
-              '~/crosscheck/pose and ~/crosscheck/deviation'),
-    ParamSpec('crosscheck.threshold', float, 0.5, 'diagnostics WARN when kiss-icp and this '
-              'node disagree by more than this [m]', range=(0.0, None)),
-    ParamSpec('crosscheck.voxel_size', float, 0.0, 'kiss-icp voxel size [m] (0: kiss-icp '
-              'default, max_range / 100)', range=(0.0, 100.0)),
-]
-if analyze_motion is not None:
-    NODE_SPECS += [
-        ParamSpec('motion.reference', str, 'previous', '~/analyze_motion analyses the motion '
-                  'from the previous scan (previous) or the reference model (model) to the '
-                  'latest scan', choices=('previous', 'model')),
-        ParamSpec('motion.max_markers', int, 500, 'arrows in ~/motion_markers',
-                  range=(1, 100000)),
-        ParamSpec('motion.max_points', int, 5000, 'each surface is thinned to at most this '
-                  'many points (evenly spaced rows) before the analysis', range=(10, 10000000)),
-    ]
-READ_ONLY = ('input', 'qos.reliability', 'qos.depth', 'initial_guess.topic')
 
 
 class ScanAligner(Node):
