@@ -36,6 +36,22 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from geometry_msgs.msg import PoseStamped  # noqa: E402
+from rangereg_ros import messages  # noqa: E402
+from rangereg_ros.core.config import read_yaml_config  # noqa: E402
+from rangereg_ros.core.geometry import invert, pose_from_xyzrpy, transform_error  # noqa: E402
+from rangereg_ros.eval.crosscheck import KissIcpCrosscheck  # noqa: E402
+from rangereg_ros.odometry import ScanPipeline  # noqa: E402
+from rangereg_ros.odometry.node_config import node_configs  # noqa: E402
+import rclpy  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.qos import qos_profile_sensor_data  # noqa: E402
+from sensor_msgs.msg import PointCloud2  # noqa: E402
+from std_msgs.msg import Header  # noqa: E402
+from threadpoolctl import threadpool_limits  # noqa: E402
+import yaml  # noqa: E402
+
 
 class Street:
     """A straight street canyon along x; the sensor drives along it at 1.73 m height."""
@@ -49,7 +65,6 @@ class Street:
 
     def pose(self, t: float) -> np.ndarray:
         """T_world_sensor at time t: 1 m/s forward with a gentle weave."""
-        from rangereg_ros.core.geometry import pose_from_xyzrpy
         return pose_from_xyzrpy([1.0 * t, 0.5 * np.sin(0.2 * t), 1.73, 0.0, 0.0,
                                  0.1 * np.cos(0.2 * t)])
 
@@ -98,16 +113,8 @@ def _flat(nested, prefix=''):
 
 def offline(args, street: 'Street', n: int) -> None:
     """Our pipeline (same parameters as the node) and kiss-icp on the same scans, in turn."""
-    import yaml
-    from rangereg_ros.cli.odometry import node_configs
-    from rangereg_ros.core.config import read_yaml_config
-    from rangereg_ros.core.geometry import invert, transform_error
-    from rangereg_ros.eval.crosscheck import KissIcpCrosscheck
-    from rangereg_ros.odometry import ScanPipeline
-    from rangereg_ros.ros.scan_aligner import limit_blas_threads
     if not (os.environ.get('OPENBLAS_NUM_THREADS') or os.environ.get('OMP_NUM_THREADS')):
-        import scipy.linalg  # noqa: F401 - load scipy's OpenBLAS too
-        limit_blas_threads(1)     # as the node does (scan_aligner.main)
+        threadpool_limits(limits=1, user_api='blas')     # as the node does (scan_aligner.main)
     params = _flat(read_yaml_config(Path(args.params_file)))
     for kv in args.set:
         k, v = kv.split(':=', 1)
@@ -182,17 +189,6 @@ def main() -> int:
         cmd += ['-p', kv]
     node_proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL,
                                  stderr=subprocess.PIPE, text=True)
-
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.qos import qos_profile_sensor_data
-    from diagnostic_msgs.msg import DiagnosticArray
-    from geometry_msgs.msg import PoseStamped
-    from sensor_msgs.msg import PointCloud2
-    from std_msgs.msg import Header
-    from rangereg_ros.core.geometry import invert, transform_error
-    from rangereg_ros import messages
-
     rclpy.init(args=[])   # our own argv (--set k:=v) is not ROS arguments
     node = rclpy.create_node('throughput_publisher', start_parameter_services=False)
     pub = node.create_publisher(PointCloud2, '/bench/points', qos_profile_sensor_data)

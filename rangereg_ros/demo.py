@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import os
 from pathlib import Path
+import signal
 import subprocess
 import sys
 import tempfile
@@ -21,11 +22,25 @@ import threading
 import time
 from typing import List, Optional
 
+from ament_index_python.packages import get_package_prefix, PackageNotFoundError
+from geometry_msgs.msg import PoseStamped
 import numpy as np
+from rangereg_ros.bag import bag_topics, read_scans
+from rangereg_ros.cli.evaluate import plot
+from rangereg_ros.cli.simulate import write_sequence
+from rangereg_ros.core.config import config_dirs
+from rangereg_ros.eval.trajectory import evaluate, Trajectory, write_tum
+from rangereg_ros.messages import pose_to_matrix, stamp_to_sec
+from rangereg_ros.odometry.node_config import node_configs
+from rangereg_ros.odometry.offline import InputScan, run_pipeline
+from rangereg_ros.ros.player import BagPlayer
+from rangereg_ros.sim.simulate import make_sequence
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 
 def scan_aligner_executable() -> str:
-    from ament_index_python.packages import get_package_prefix, PackageNotFoundError
     try:
         prefix = get_package_prefix('rangereg_ros')
     except PackageNotFoundError:
@@ -43,7 +58,6 @@ def hermetic_env() -> dict:
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     env.setdefault('ROS_DOMAIN_ID', str(1 + os.getpid() % 100))
     if 'FASTRTPS_DEFAULT_PROFILES_FILE' not in env:
-        from rangereg_ros.core.config import config_dirs
         for d in config_dirs():
             if (d / 'fastdds_large_clouds.xml').is_file():
                 env['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(d / 'fastdds_large_clouds.xml')
@@ -55,12 +69,6 @@ class PoseRecorder:
     """Subscribe to a PoseStamped topic in a background executor and keep every pose."""
 
     def __init__(self, topic: str, context=None) -> None:
-        import rclpy
-        from geometry_msgs.msg import PoseStamped
-        from rclpy.executors import SingleThreadedExecutor
-        from rclpy.qos import QoSProfile, ReliabilityPolicy
-        from rangereg_ros.messages import pose_to_matrix, stamp_to_sec
-        self._conv = (pose_to_matrix, stamp_to_sec)
         self.node = rclpy.create_node('rangereg_demo_recorder', context=context,
                                       start_parameter_services=False)
         self.stamps: List[float] = []
@@ -80,10 +88,9 @@ class PoseRecorder:
             self.executor.spin_once(timeout_sec=0.05)
 
     def _on_pose(self, msg) -> None:
-        to_T, to_s = self._conv
         with self._lock:
-            self.stamps.append(to_s(msg.header.stamp))
-            self.poses.append(to_T(msg.pose))
+            self.stamps.append(stamp_to_sec(msg.header.stamp))
+            self.poses.append(pose_to_matrix(msg.pose))
             self.arrival.append(time.monotonic())
 
     def count(self) -> int:
@@ -115,7 +122,6 @@ def start_node(params: List[str], env: dict, log_path: Path) -> subprocess.Popen
 
 def stop_node(proc: subprocess.Popen) -> None:
     if proc.poll() is None:
-        import signal
         proc.send_signal(signal.SIGINT)
         try:
             proc.wait(timeout=10)
@@ -128,8 +134,6 @@ def play_into_node(bag: Path, node_params: List[str], workdir: Path, rate: float
                    expected: int, env: Optional[dict] = None, node_name: str = 'scan_aligner',
                    startup_timeout: float = 30.0):
     """Start scan_aligner, play ``bag`` into it, return (stamps, poses, node log text)."""
-    import rclpy
-    from rangereg_ros.bag import BagPlayer
     env = env or hermetic_env()
     for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID',
               'FASTRTPS_DEFAULT_PROFILES_FILE'):
@@ -142,7 +146,7 @@ def play_into_node(bag: Path, node_params: List[str], workdir: Path, rate: float
     rec = player = None
     try:
         rec = PoseRecorder(f'/{node_name}/pose', context=context)
-        player = BagPlayer(bag, topics=['/points'] if '/points' in _topics(bag) else ['/scan'],
+        player = BagPlayer(bag, topics=['/points'] if '/points' in bag_topics(bag) else ['/scan'],
                            rate=rate, context=context)
         deadline = time.monotonic() + startup_timeout
         while True:
@@ -171,11 +175,6 @@ def play_into_node(bag: Path, node_params: List[str], workdir: Path, rate: float
         stop_node(proc)
 
 
-def _topics(bag: Path):
-    from rangereg_ros.bag import bag_topics
-    return bag_topics(bag)
-
-
 def main(argv: Optional[List[str]] = None) -> int:
     ap = argparse.ArgumentParser(prog='python -m rangereg_ros.demo', description=__doc__)
     ap.add_argument('--frames', type=int, default=30)
@@ -186,12 +185,6 @@ def main(argv: Optional[List[str]] = None) -> int:
     ap.add_argument('--out', default='out/demo', help='folder for the bag, trajectories, plot')
     args = ap.parse_args(argv)
     t_start = time.monotonic()
-    from rangereg_ros.cli.evaluate import plot
-    from rangereg_ros.cli.odometry import InputScan, node_configs, run_pipeline
-    from rangereg_ros.cli.simulate import write_sequence
-    from rangereg_ros.sim.simulate import make_sequence
-    from rangereg_ros.eval.trajectory import evaluate, Trajectory, write_tum
-    from rangereg_ros.bag import read_scans
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix='demo_', dir=out))

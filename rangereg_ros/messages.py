@@ -5,6 +5,11 @@ Duck-typed message <-> numpy conversions (rclpy messages and rosbags dataclasses
 read only the field names that rclpy and rosbags share (``fields``, ``point_step``,
 ``row_step``, ``data`` ...), so the node and the offline tools decode clouds the same way.
 Every malformed message raises ``ValueError`` with a message that names the problem.
+
+The builders (:func:`make_header`, :func:`make_cloud`) take the message classes to
+instantiate: rosbags classes (``typestore.types[...]``) for bags, rclpy classes for the
+node, imported from the ROS message packages only when none are given. Nothing here imports
+ROS at module level, so the offline tools run where no ROS is installed.
 """
 
 from __future__ import annotations
@@ -14,9 +19,12 @@ from typing import Any, Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
-# sensor_msgs/PointField datatypes -> numpy type codes
+from rangereg_ros.core.geometry import matrix_to_quat, quat_to_matrix
+
+# sensor_msgs/PointField datatypes <-> numpy type codes (little-endian, without the order)
 POINTFIELD_DTYPES = {1: 'i1', 2: 'u1', 3: 'i2', 4: 'u2', 5: 'i4', 6: 'u4', 7: 'f4', 8: 'f8'}
-FLOAT32 = 7
+DTYPE_POINTFIELDS = {code: datatype for datatype, code in POINTFIELD_DTYPES.items()}
+FLOAT32 = DTYPE_POINTFIELDS['f4']
 TIME_FIELDS = ('t', 'time', 'timestamp')
 _U32 = 2 ** 32 - 1
 
@@ -33,7 +41,7 @@ class CloudData:
     time_field: Optional[str] = None
 
 
-# --------------------------------------------------------------------------- stamps
+# --------------------------------------------------------------------------- stamps, headers
 def stamp_to_sec(stamp: Any) -> float:
     """builtin_interfaces/Time (``sec``, ``nanosec``) -> float seconds."""
     return float(stamp.sec) + float(stamp.nanosec) * 1e-9
@@ -43,15 +51,32 @@ def stamp_to_ns(stamp: Any) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
-def sec_to_stamp(t: float, stamp: Any = None) -> Any:
-    """Float seconds -> a Time message (filled in place when ``stamp`` is given)."""
-    if stamp is None:
-        from builtin_interfaces.msg import Time
-        stamp = Time()
+def sec_to_stamp(t: float, stamp: Any = None, time_cls: Any = None) -> Any:
+    """
+    Float seconds -> a builtin_interfaces/Time.
+
+    Filled in place when ``stamp`` is given, else a new ``time_cls`` (default: rclpy's).
+    """
     ns = int(round(float(t) * 1e9))
-    stamp.sec = ns // 1_000_000_000
-    stamp.nanosec = ns % 1_000_000_000
-    return stamp
+    sec, nanosec = ns // 1_000_000_000, ns % 1_000_000_000
+    if stamp is not None:
+        stamp.sec, stamp.nanosec = sec, nanosec
+        return stamp
+    if time_cls is None:
+        from builtin_interfaces.msg import Time as time_cls   # rclpy message, only if asked
+    return time_cls(sec=sec, nanosec=nanosec)
+
+
+def make_header(stamp_s: float, frame_id: str, header_cls: Any = None,
+                time_cls: Any = None) -> Any:
+    """std_msgs/Header of ``header_cls`` (default rclpy's); a ROS 1 Header gets ``seq=0``."""
+    if header_cls is None:
+        from std_msgs.msg import Header as header_cls   # rclpy message, only if asked
+    kw: Dict[str, Any] = {'stamp': sec_to_stamp(stamp_s, time_cls=time_cls),
+                          'frame_id': frame_id}
+    if 'seq' in getattr(header_cls, '__dataclass_fields__', ()):
+        kw['seq'] = 0
+    return header_cls(**kw)
 
 
 # --------------------------------------------------------------------------- PointCloud2
@@ -231,42 +256,60 @@ def cloud_to_points(msg: Any, with_times: bool = True) -> CloudData:
                      stamp_s=stamp_s, num_raw=num_raw, time_field=tfield)
 
 
-def make_cloud(fields: Dict[str, np.ndarray], header: Any = None, cls: Any = None,
-               field_cls: Any = None) -> Any:
-    """Build an unorganised float32 PointCloud2 from equally long columns (e.g. x, y, z)."""
+def make_cloud(columns: Dict[str, np.ndarray], header: Any = None, cls: Any = None,
+               field_cls: Any = None, dtype: Any = None) -> Any:
+    """
+    Build an unorganised PointCloud2 packing ``columns`` (name -> 1-D array) tightly in order.
+
+    Each column keeps its dtype (float32, uint16, ...; or every column is cast to ``dtype``),
+    as drivers lay out e.g. Velodyne's ``x y z intensity ring time`` (22-byte points,
+    unaligned floats). ``cls`` and ``field_cls`` are the PointCloud2 and PointField classes
+    (default rclpy's); ``header`` is required for classes without defaults (rosbags).
+    """
     if cls is None:
-        from sensor_msgs.msg import PointCloud2 as cls
+        from sensor_msgs.msg import PointCloud2 as cls   # rclpy message, only if asked
     if field_cls is None:
-        from sensor_msgs.msg import PointField as field_cls
-    names = list(fields)
-    n = int(np.asarray(fields[names[0]]).shape[0]) if names else 0
-    arr = np.empty((n, len(names)), dtype='<f4')
-    for i, name in enumerate(names):
-        col = np.asarray(fields[name]).reshape(-1)
-        if col.shape[0] != n:
-            raise ValueError(f'field {name!r} has {col.shape[0]} values, expected {n}')
-        arr[:, i] = col
-    msg = cls()
+        from sensor_msgs.msg import PointField as field_cls   # rclpy message, only if asked
+    names = list(columns)
+    cols = [np.asarray(columns[nm]).reshape(-1) for nm in names]
+    if dtype is not None:
+        cols = [c.astype(dtype, copy=False) for c in cols]
+    n = cols[0].shape[0] if cols else 0
+    formats = []
+    for nm, c in zip(names, cols):
+        if c.shape[0] != n:
+            raise ValueError(f'field {nm!r} has {c.shape[0]} values, expected {n}')
+        code = c.dtype.newbyteorder('<').str[1:] if c.dtype.byteorder == '>' else c.dtype.str[1:]
+        if code not in DTYPE_POINTFIELDS:
+            raise ValueError(f'field {nm!r} has dtype {c.dtype}, which PointField cannot hold '
+                             f'(one of {", ".join(DTYPE_POINTFIELDS)})')
+        formats.append('<' + code)
+    dt = np.dtype({'names': names, 'formats': formats})
+    arr = np.empty(n, dtype=dt)
+    for nm, c in zip(names, cols):
+        arr[nm] = c
+    fields = [field_cls(name=nm, offset=dt.fields[nm][1],
+                        datatype=DTYPE_POINTFIELDS[dt.fields[nm][0].str[1:]], count=1)
+              for nm in names]
+    raw = arr.tobytes()
+    kw: Dict[str, Any] = dict(
+        height=1, width=n, fields=fields, is_bigendian=False, point_step=dt.itemsize,
+        row_step=dt.itemsize * n,
+        # rosbags serializes uint8[] from numpy arrays, rclpy stores bytes as array('B')
+        data=np.frombuffer(raw, dtype=np.uint8) if hasattr(cls, '__dataclass_fields__')
+        else raw,
+        is_dense=bool(all(np.isfinite(c).all() for c in cols if c.dtype.kind == 'f')))
     if header is not None:
-        msg.header = header
-    msg.height = 1
-    msg.width = n
-    msg.fields = [field_cls(name=name, offset=4 * i, datatype=FLOAT32, count=1)
-                  for i, name in enumerate(names)]
-    msg.is_bigendian = False
-    msg.point_step = 4 * len(names)
-    msg.row_step = msg.point_step * n
-    msg.is_dense = bool(np.isfinite(arr).all())
-    msg.data = arr.tobytes()
-    return msg
+        kw['header'] = header
+    return cls(**kw)
 
 
 def points_to_cloud(points: np.ndarray, header: Any = None, **extra: np.ndarray) -> Any:
-    """PointCloud2 with ``x, y, z`` and any extra float fields (e.g. residual, weight)."""
+    """Float32 PointCloud2 with ``x, y, z`` and any extra fields (e.g. residual, weight)."""
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     fields = {'x': pts[:, 0], 'y': pts[:, 1], 'z': pts[:, 2]}
     fields.update(extra)
-    return make_cloud(fields, header)
+    return make_cloud(fields, header, dtype=np.float32)
 
 
 # --------------------------------------------------------------------------- LaserScan
@@ -300,15 +343,14 @@ def scan_to_points(msg: Any, max_ranges: int = 1_000_000) -> CloudData:
 
 # --------------------------------------------------------------------------- poses
 def matrix_to_quaternion(T: np.ndarray) -> np.ndarray:
-    """Rotation of a 4x4 (or 3x3) as a unit quaternion (x, y, z, w)."""
-    from scipy.spatial.transform import Rotation
-    return Rotation.from_matrix(np.asarray(T, dtype=float)[:3, :3]).as_quat()
+    """Rotation of a 4x4 (or 3x3) as a unit quaternion (x, y, z, w), w >= 0."""
+    return matrix_to_quat(np.asarray(T, dtype=float)[:3, :3])[0]
 
 
 def matrix_to_pose(T: np.ndarray, pose: Any = None) -> Any:
     """4x4 -> geometry_msgs/Pose (filled in place when ``pose`` is given)."""
     if pose is None:
-        from geometry_msgs.msg import Pose
+        from geometry_msgs.msg import Pose   # rclpy message, only if asked
         pose = Pose()
     T = np.asarray(T, dtype=float)
     q = matrix_to_quaternion(T)
@@ -320,14 +362,13 @@ def matrix_to_pose(T: np.ndarray, pose: Any = None) -> Any:
 
 def pose_to_matrix(pose: Any) -> np.ndarray:
     """geometry_msgs/Pose -> 4x4 (the quaternion is normalised; ValueError if it is zero)."""
-    from scipy.spatial.transform import Rotation
     q = np.array([pose.orientation.x, pose.orientation.y, pose.orientation.z,
                   pose.orientation.w], dtype=float)
     norm = np.linalg.norm(q)
     if not np.isfinite(norm) or norm < 1e-9:
         raise ValueError(f'pose orientation {q.tolist()} is not a valid quaternion')
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat(q / norm).as_matrix()
+    T[:3, :3] = quat_to_matrix(q / norm)[0]
     T[:3, 3] = (pose.position.x, pose.position.y, pose.position.z)
     if not np.isfinite(T).all():
         raise ValueError('pose position is not finite')
@@ -343,3 +384,51 @@ def covariance_to_ros(cov: Optional[np.ndarray]) -> list:
         return [0.0] * 36
     perm = [3, 4, 5, 0, 1, 2]
     return [float(v) for v in c[np.ix_(perm, perm)].reshape(-1)]
+
+
+# --------------------------------------------------------------------------- markers
+def motion_markers(points: np.ndarray, displacement: np.ndarray, stamp: Any, frame_id: str,
+                   max_markers: int, array_cls: Any = None, marker_cls: Any = None,
+                   point_cls: Any = None) -> Any:
+    """
+    Build a MarkerArray of displacement arrows (at most ``max_markers``, evenly spaced rows).
+
+    The first marker deletes the previous arrows. Arrows are coloured from blue (no motion)
+    to red (the largest displacement) and scaled with it. The classes (default rclpy's
+    MarkerArray, Marker and Point) must construct without arguments.
+    """
+    if array_cls is None:
+        from visualization_msgs.msg import MarkerArray as array_cls   # rclpy, only if asked
+    if marker_cls is None:
+        from visualization_msgs.msg import Marker as marker_cls   # rclpy, only if asked
+    if point_cls is None:
+        from geometry_msgs.msg import Point as point_cls   # rclpy message, only if asked
+    points = np.asarray(points, dtype=float).reshape(-1, 3)
+    displacement = np.asarray(displacement, dtype=float).reshape(-1, 3)
+    mag = np.linalg.norm(displacement, axis=1)
+    markers = array_cls()
+    clear = marker_cls()
+    clear.action = marker_cls.DELETEALL
+    markers.markers.append(clear)
+    n = points.shape[0]
+    step = max(1, n // int(max_markers))
+    scale = float(mag.max()) if mag.size and mag.max() > 0 else 1.0
+    for i, idx in enumerate(range(0, n, step)):
+        m = marker_cls()
+        m.header.stamp = stamp
+        m.header.frame_id = frame_id
+        m.ns = 'motion'
+        m.id = i
+        m.type = marker_cls.ARROW
+        m.action = marker_cls.ADD
+        p0, d = points[idx], displacement[idx]
+        m.points = [point_cls(x=float(p0[0]), y=float(p0[1]), z=float(p0[2])),
+                    point_cls(x=float(p0[0] + d[0]), y=float(p0[1] + d[1]),
+                              z=float(p0[2] + d[2]))]
+        m.scale.x, m.scale.y, m.scale.z = 0.2 * scale / 10, 0.4 * scale / 10, 0.0
+        m.color.r = float(mag[idx] / scale)
+        m.color.b = 1.0 - m.color.r
+        m.color.a = 1.0
+        m.pose.orientation.w = 1.0
+        markers.markers.append(m)
+    return markers

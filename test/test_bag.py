@@ -6,6 +6,9 @@ import numpy as np
 import pytest
 from rangereg_ros.bag import (BagError, cloud_message, iter_raw, laserscan_message,
                               pose_message, read_poses, read_scans, typestore, write_bag)
+from rangereg_ros.messages import cloud_to_points
+from rclpy.serialization import deserialize_message
+from sensor_msgs.msg import PointCloud2
 
 
 def _cloud(rng, n=200):
@@ -55,15 +58,12 @@ def test_storages_read_the_same(tmp_path, rng, storage):
 
 
 def test_ros1_raw_messages_become_ros2_cdr(tmp_path, rng):
-    from rclpy.serialization import deserialize_message
-    from sensor_msgs.msg import PointCloud2
     ts = typestore('ros1')
     recs, truth = _records(ts, rng)
     write_bag(tmp_path / 'b.bag', recs, storage='ros1', typestore=ts)
     raws = [r for r in iter_raw(tmp_path / 'b.bag', ['/points'])]
     msg = deserialize_message(raws[0][3], PointCloud2)
     assert msg.width == 200 and msg.header.frame_id == 'lidar'
-    from rangereg_ros.messages import cloud_to_points
     assert np.array_equal(cloud_to_points(msg).points, truth[0][1].astype(np.float64))
 
 

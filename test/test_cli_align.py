@@ -8,14 +8,16 @@ import numpy as np
 import pytest
 
 from conftest import assert_transform_close, DATA_DIR, pose, room_scan
+from rangereg_ros.cli import CliError, parse_sets
 from rangereg_ros.cli.main import main
+from rangereg_ros.core import io
+from rangereg_ros.core.config import load_config
 
 OUTDOOR = DATA_DIR / 'koide3_gicp_outdoor_pair'
 
 
 @pytest.fixture(scope='module')
 def pair(tmp_path_factory):
-    from rangereg_ros.core import io
     d = tmp_path_factory.mktemp('pair')
     T = pose(0.1, 0.05, 0.0, yaw=0.05)
     io.write_ply(d / 'target.ply', room_scan(np.eye(4), n_az=720, n_el=64, seed=1))
@@ -56,7 +58,6 @@ def test_set_overrides_and_init_file(pair, capsys, tmp_path):
 
 
 def test_target_can_be_a_primitive(tmp_path, capsys):
-    from rangereg_ros.core import io
     rng = np.random.default_rng(0)
     v = rng.normal(size=(2000, 3))
     v /= np.linalg.norm(v, axis=1, keepdims=True)
@@ -92,3 +93,21 @@ def test_bad_input_exits_2_with_one_line(pair, tmp_path, args, message):
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and 'Traceback' not in out.stderr, out.stderr
     assert message in lines[0] and lines[0].startswith('rangereg align: error:')
+
+
+def test_one_set_parser_yaml_values_as_ros_parameters():
+    sets = parse_sets(['convergence.max_iterations=80', 'metric = point_to_point',
+                       'rejection.methods=[max_distance, trimmed]', 'a.flag=true',
+                       'sampling.random.ratio=0.3', 'empty=', 'text=[unclosed'])
+    assert sets == {'convergence.max_iterations': 80, 'metric': 'point_to_point',
+                    'rejection.methods': ['max_distance', 'trimmed'], 'a.flag': True,
+                    'sampling.random.ratio': 0.3, 'empty': '', 'text': '[unclosed'}
+    with pytest.raises(CliError, match="--set expects KEY=VALUE, got 'nokey'"):
+        parse_sets(['nokey'])
+    # the schema takes YAML-typed values and strings alike
+    typed = load_config(None, parse_sets(['convergence.max_iterations=80',
+                                          'rejection.methods=[max_distance,trimmed]']))
+    strings = load_config(None, {'convergence.max_iterations': '80',
+                                 'rejection.methods': '[max_distance,trimmed]'})
+    assert typed.to_dict() == strings.to_dict()
+    assert typed.convergence.max_iterations == 80

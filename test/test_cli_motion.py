@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from rangereg_ros.cli.main import main
+from rangereg_ros.core.io import read_cloud
 
 
 @pytest.fixture(scope='module')
@@ -39,7 +40,6 @@ def test_cli_motion_json_out_and_interpolate(pair, capsys):
     # at least halves the error of "no motion" (12 iterations, 40 centres: plumbing test)
     assert s['correspondence']['mean_error'] < 0.5 * np.linalg.norm(after - before, axis=1).mean()
     assert 'iteration 1/12' in cap.err
-    from rangereg_ros.core.io import read_cloud
     cloud = read_cloud(out)
     np.testing.assert_allclose(cloud.points, before, atol=1e-5)
     mid = read_cloud(d / 'field_01.ply').points

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from rangereg_ros.cli.main import main
 from rangereg_ros.cli.simulate import write_sequence
+from rangereg_ros.core.io import write_ply
 from rangereg_ros.sim.simulate import make_sequence
 from rangereg_ros.eval.trajectory import evaluate, read_trajectory, read_tum
 
@@ -41,7 +42,6 @@ def test_odometry_bag_with_crosscheck(sim_bag, tmp_path, capsys):
 
 
 def test_odometry_folder_skips_a_bad_scan(sim_bag, tmp_path, capsys):
-    from rangereg_ros.core.io import write_ply
     _, seq = sim_bag
     folder = tmp_path / 'scans'
     folder.mkdir()

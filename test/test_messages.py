@@ -13,6 +13,7 @@ from rosbags.typesys import get_typestore, Stores
 from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import LaserScan, PointCloud2, PointField
 from std_msgs.msg import Header
+from visualization_msgs.msg import Marker
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 CODES = {'i1': 1, 'u1': 2, 'i2': 3, 'u2': 4, 'i4': 5, 'u4': 6, 'f4': 7, 'f8': 8}
@@ -156,6 +157,60 @@ def test_make_cloud_round_trip_and_dense_flag(rng):
     np.testing.assert_allclose(messages.cloud_to_points(msg).points, pts, rtol=1e-6)
     empty = messages.points_to_cloud(np.zeros((0, 3)))
     assert empty.width == 0 and messages.cloud_to_points(empty).points.shape == (0, 3)
+
+
+@pytest.mark.parametrize('flavour', ['rclpy', 'rosbags'])
+def test_one_builder_keeps_column_dtypes_for_rclpy_and_rosbags_classes(rng, flavour):
+    n = 50
+    cols = {'x': rng.normal(size=n).astype(np.float32), 'y': rng.normal(size=n).astype('>f4'),
+            'z': rng.normal(size=n).astype(np.float32),
+            'intensity': rng.uniform(0, 255, n).astype(np.float32),
+            'ring': (np.arange(n) % 16).astype(np.uint16),
+            'time': rng.uniform(-0.05, 0.05, n).astype(np.float64)}
+    if flavour == 'rosbags':
+        header = messages.make_header(3.25, 'lidar', TS.types['std_msgs/msg/Header'],
+                                      TS.types['builtin_interfaces/msg/Time'])
+        msg = messages.make_cloud(cols, header, TS.types['sensor_msgs/msg/PointCloud2'],
+                                  TS.types['sensor_msgs/msg/PointField'])
+        TS.serialize_cdr(msg, 'sensor_msgs/msg/PointCloud2')   # a valid rosbags message
+    else:
+        msg = messages.make_cloud(cols, messages.make_header(3.25, 'lidar'))
+    assert [f.name for f in msg.fields] == list(cols)
+    assert [int(f.datatype) for f in msg.fields] == [7, 7, 7, 7, 4, 8]
+    assert [int(f.offset) for f in msg.fields] == [0, 4, 8, 12, 16, 18]
+    assert msg.point_step == 26 and msg.row_step == 26 * n and not msg.is_bigendian
+    out = messages.cloud_to_points(msg)
+    assert out.frame_id == 'lidar' and out.stamp_s == 3.25 and out.time_field == 'time'
+    np.testing.assert_array_equal(out.points[:, 1], cols['y'].astype(np.float64))
+    np.testing.assert_array_equal(out.times, cols['time'])
+    dec = messages.cloud_fields(msg, ['ring', 'intensity'])
+    assert dec['ring'].dtype == np.uint16 and np.array_equal(dec['ring'], cols['ring'])
+    assert messages.POINTFIELD_DTYPES[messages.DTYPE_POINTFIELDS['u2']] == 'u2'
+
+
+def test_builder_rejects_unsupported_dtypes_and_ragged_columns():
+    with pytest.raises(ValueError, match="field 'n' has dtype int64"):
+        messages.make_cloud({'x': np.zeros(3, np.float32), 'n': np.zeros(3, np.int64)})
+    with pytest.raises(ValueError, match="field 'y' has 2 values, expected 3"):
+        messages.make_cloud({'x': np.zeros(3), 'y': np.zeros(2)})
+    msg = messages.make_cloud({'x': [1.0, 2.0], 'y': [0.0, 0.0], 'z': [0.0, 0.0]},
+                              dtype=np.float32)
+    assert msg.point_step == 12 and list(messages.cloud_to_points(msg).points[:, 0]) == [1, 2]
+
+
+def test_motion_markers_clear_then_arrows(rng):
+    pts = rng.normal(size=(100, 3))
+    disp = np.zeros((100, 3))
+    disp[:, 2] = np.linspace(0, 0.5, 100)
+    stamp = messages.sec_to_stamp(7.0)
+    arr = messages.motion_markers(pts, disp, stamp, 'odom', max_markers=10)
+    assert arr.markers[0].action == Marker.DELETEALL and len(arr.markers) == 11
+    last = arr.markers[-1]
+    assert last.type == Marker.ARROW and last.header.frame_id == 'odom' and last.ns == 'motion'
+    assert [m.id for m in arr.markers[1:]] == list(range(10))
+    np.testing.assert_allclose([last.points[0].x, last.points[0].y, last.points[0].z], pts[90])
+    assert last.points[1].z == pytest.approx(pts[90, 2] + disp[90, 2])
+    assert last.color.r == pytest.approx(disp[90, 2] / 0.5) and arr.markers[1].color.b == 1.0
 
 
 def _good(xyz):

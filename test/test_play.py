@@ -4,14 +4,21 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import threading
+import time
 
 import numpy as np
 from rangereg_ros.bag import read_scans
-from rangereg_ros.cli.odometry import InputScan, node_configs, run_pipeline
-from rangereg_ros.odometry import NODE_DEFAULT_PRESET
 from rangereg_ros.cli.simulate import write_sequence
-from rangereg_ros.sim.simulate import make_sequence
 from rangereg_ros.demo import hermetic_env, play_into_node
+from rangereg_ros.odometry import NODE_DEFAULT_PRESET
+from rangereg_ros.odometry.node_config import node_configs
+from rangereg_ros.odometry.offline import InputScan, run_pipeline
+from rangereg_ros.sim.simulate import make_sequence
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import LaserScan
 
 
 def test_play_into_node_matches_offline(tmp_path):
@@ -47,11 +54,6 @@ def test_play_cli_errors_are_one_line(tmp_path):
 
 
 def test_play_cli_publishes_with_clock(tmp_path):
-    import threading
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor
-    from rosgraph_msgs.msg import Clock
-    from sensor_msgs.msg import LaserScan
     seq = make_sequence('indoor', 'laser2d', frames=5)
     write_sequence(tmp_path / 'b', seq, storage='mcap')
     ctx = rclpy.context.Context()
@@ -74,7 +76,6 @@ def test_play_cli_publishes_with_clock(tmp_path):
                            capture_output=True, text=True, timeout=90, env=hermetic_env())
         assert r.returncode == 0, r.stderr
         assert 'played 5 messages' in r.stdout
-        import time
         deadline = time.monotonic() + 5
         while len(got) < 5 and time.monotonic() < deadline:
             time.sleep(0.05)

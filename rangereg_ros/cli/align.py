@@ -5,21 +5,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from typing import Dict, List
 
 import numpy as np
-
-
-def parse_sets(items: List[str]) -> Dict[str, str]:
-    """``['a.b=1', 'c=[x,y]']`` -> ``{'a.b': '1', 'c': '[x,y]'}`` (typed by the schema)."""
-    from rangereg_ros.cli.main import CliError
-    out = {}
-    for item in items or []:
-        key, sep, value = item.partition('=')
-        if not sep or not key.strip():
-            raise CliError(f'--set expects KEY=VALUE, got {item!r}')
-        out[key.strip()] = value.strip()
-    return out
+from rangereg_ros.cli import parse_sets
+from rangereg_ros.core import io
+from rangereg_ros.core.config import load_config
+from rangereg_ros.core.geometry import transform_points
+from rangereg_ros.core.icp import Registration
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -34,16 +26,14 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument('--config', metavar='PRESET_OR_YAML', default=None,
                    help='preset name or YAML file (default: the default preset)')
     p.add_argument('--set', metavar='KEY=VALUE', action='append', default=[],
-                   help='override a dotted configuration key, e.g. metric=point_to_point')
+                   help='override a dotted configuration key (YAML value), e.g. '
+                   'metric=point_to_point')
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.add_argument('--out', metavar='FILE', help='write the aligned source (PLY)')
     return p
 
 
 def run(args) -> int:
-    from rangereg_ros.core import io
-    from rangereg_ros.core.config import load_config
-    from rangereg_ros.core.icp import Registration
     config = load_config(args.config, parse_sets(args.set))
     init = io.read_transform(args.init) if args.init else np.eye(4)
     source = io.read_points(args.source)
@@ -51,7 +41,6 @@ def run(args) -> int:
     reg = Registration(config)
     result = reg.register(source, target, init)
     if args.out:
-        from rangereg_ros.core.geometry import transform_points
         io.write_ply(args.out, transform_points(result.T_target_source, source))
     if args.json:
         print(json.dumps(result.summary()))

@@ -51,7 +51,7 @@ def format_table(ev: Evaluation, name: str = '') -> str:
 
 def plot(path: str, evaluations, labels) -> None:
     """Top view of the ground truth and the aligned estimates, and the error over time."""
-    import matplotlib
+    import matplotlib   # optional and slow to import: only for --plot
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
     fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(12, 5))

@@ -9,24 +9,16 @@ arguments) end with exit status 2 and one readable line, never a traceback.
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 from typing import List, Optional
 
-from rangereg_ros.cli import CliError
+from rangereg_ros.cli import align, CliError, evaluate, motion, odometry, play, simulate
+from rangereg_ros.core.types import ConfigError, FileFormatError, RegistrationError
 
-SUBCOMMANDS = ['align', 'odometry', 'evaluate', 'simulate', 'play', 'motion']
+SUBCOMMANDS = {'align': align, 'odometry': odometry, 'evaluate': evaluate,
+               'simulate': simulate, 'play': play, 'motion': motion}
 
 EXIT_USAGE = 2
-
-
-def _load(name: str):
-    try:
-        return importlib.import_module(f'rangereg_ros.cli.{name}')
-    except ModuleNotFoundError as err:
-        if err.name == f'rangereg_ros.cli.{name}':
-            return None
-        raise
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,18 +27,14 @@ def build_parser() -> argparse.ArgumentParser:
         'bags, evaluation, simulation and nonrigid motion analysis.')
     sub = parser.add_subparsers(dest='command', metavar='COMMAND')
     sub.required = True
-    for name in SUBCOMMANDS:
-        mod = _load(name)
-        if mod is not None:
-            p = mod.add_parser(sub)
-            p.set_defaults(_run=mod.run)
+    for mod in SUBCOMMANDS.values():
+        p = mod.add_parser(sub)
+        p.set_defaults(_run=mod.run)
     return parser
 
 
-def user_errors():
-    """Exception types reported as one line (exit 2) rather than a traceback."""
-    from rangereg_ros.core.types import ConfigError, FileFormatError, RegistrationError
-    return (CliError, ConfigError, FileFormatError, RegistrationError, ValueError, OSError)
+# Exception types reported as one line (exit 2) rather than a traceback.
+USER_ERRORS = (CliError, ConfigError, FileFormatError, RegistrationError, ValueError, OSError)
 
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -57,7 +45,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     except KeyboardInterrupt:
         print('rangereg: interrupted', file=sys.stderr)
         return 130
-    except user_errors() as err:
+    except USER_ERRORS as err:
         msg = str(err) or type(err).__name__
         if isinstance(err, OSError) and err.filename and err.strerror:
             msg = f'{err.filename}: {err.strerror}'

@@ -9,6 +9,11 @@ import sys
 from typing import Any, Dict, Optional
 
 import numpy as np
+from rangereg_ros.cli import CliError, parse_sets
+from rangereg_ros.core.config import read_yaml_config
+from rangereg_ros.core.io import read_points, write_ply
+from rangereg_ros.core.nonrigid import MotionConfig, NonrigidMotion
+from rangereg_ros.core.types import ConfigError
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -40,16 +45,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     return p
 
 
-def _read(path: str) -> np.ndarray:
-    from rangereg_ros.core.io import read_points
-    return read_points(path)
-
-
-def _load_config(args) -> Any:
-    from rangereg_ros.cli.align import parse_sets
-    from rangereg_ros.core.config import read_yaml_config
-    from rangereg_ros.core.nonrigid import MotionConfig
-    from rangereg_ros.core.types import ConfigError
+def _load_config(args) -> MotionConfig:
     cfg = MotionConfig()
     if args.config:
         data = read_yaml_config(Path(args.config))
@@ -62,7 +58,6 @@ def _load_config(args) -> Any:
 
 
 def _ground_truth(spec: str, nb: int, na: int) -> np.ndarray:
-    from rangereg_ros.cli.main import CliError
     if spec == 'rows':
         if nb != na:
             raise CliError(f'--correspondence rows needs surfaces of equal size, got {nb} and '
@@ -86,7 +81,6 @@ def _ground_truth(spec: str, nb: int, na: int) -> np.ndarray:
 
 
 def _write(path: str, result, points: Optional[np.ndarray] = None) -> None:
-    from rangereg_ros.cli.main import CliError
     ext = Path(path).suffix.lower()
     f = result.fields()
     extra = {k: np.asarray(v) for k, v in f.items() if k not in ('x', 'y', 'z')}
@@ -94,7 +88,6 @@ def _write(path: str, result, points: Optional[np.ndarray] = None) -> None:
     extra['normal_residual'] = result.normal_residual
     pts = result.points if points is None else points
     if ext == '.ply':
-        from rangereg_ros.core.io import write_ply
         write_ply(path, pts, fields=extra)
     elif ext == '.npz':
         np.savez_compressed(
@@ -107,7 +100,7 @@ def _write(path: str, result, points: Optional[np.ndarray] = None) -> None:
 
 
 def _plot(path: str, result) -> None:
-    import matplotlib
+    import matplotlib   # optional and slow to import: only for --plot
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
     p, d = result.points, result.displacement
@@ -131,8 +124,6 @@ def _plot(path: str, result) -> None:
 
 
 def run(args) -> int:
-    from rangereg_ros.cli.main import CliError
-    from rangereg_ros.core.nonrigid import NonrigidMotion
     cfg = _load_config(args)
     if args.interpolate < 0:
         raise CliError(f'--interpolate must be >= 0, got {args.interpolate}')
@@ -140,7 +131,7 @@ def run(args) -> int:
         raise CliError('--interpolate needs --out FILE to name the intermediate surfaces')
     if args.out and Path(args.out).suffix.lower() not in ('.ply', '.npz'):
         raise CliError(f'--out {args.out}: unknown extension; use .ply or .npz')
-    before, after = _read(args.before), _read(args.after)
+    before, after = read_points(args.before), read_points(args.after)
     pairs = (_ground_truth(args.correspondence, before.shape[0], after.shape[0])
              if args.correspondence else None)
 

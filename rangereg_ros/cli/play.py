@@ -9,6 +9,10 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
+from typing import Dict, Sequence
+
+from rangereg_ros.cli import CliError
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -33,10 +37,24 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
+def parse_remaps(remaps: Sequence[str]) -> Dict[str, str]:
+    """``['/a:=/b']`` -> ``{'/a': '/b'}``."""
+    out = {}
+    for r in remaps or ():
+        a, sep, b = r.partition(':=')
+        if not sep or not a or not b:
+            raise CliError(f'remap {r!r} must look like FROM:=TO')
+        out[a] = b
+    return out
+
+
 def run(args) -> int:
-    import rclpy
-    from rangereg_ros.bag import BagPlayer, parse_remaps, progress_printer
-    from rangereg_ros.cli.main import CliError
+    # rclpy only here: every other subcommand runs where no ROS is installed
+    try:
+        import rclpy
+        from rangereg_ros.ros.player import BagPlayer, progress_printer
+    except ImportError as err:
+        raise CliError(f'play needs ROS 2 (rclpy and the message packages): {err}') from None
     remap = parse_remaps(args.remap)
     rclpy.init()
     player = None
@@ -56,7 +74,6 @@ def run(args) -> int:
                 print(f'rangereg play: warning: {msg}; playing anyway', file=sys.stderr)
         n = player.play(None if args.quiet else progress_printer())
         # Let reliable readers fetch the last samples before the publishers go away.
-        import time
         time.sleep(0.3)
         if not args.quiet:
             sys.stderr.write('\n')

@@ -15,7 +15,8 @@ import sys
 import time
 
 import numpy as np
-
+from rangereg_ros.bag import cloud_message, laserscan_message, pose_message, typestore, write_bag
+from rangereg_ros.eval.trajectory import write_tum
 from rangereg_ros.sim.simulate import make_sequence, SCENES, SENSORS, Sequence, SimScan
 
 WORLD_FRAME = 'world'
@@ -43,7 +44,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def scan_records(seq: Sequence, ts, progress=None):
     """Yield bag records (topic, type, log time ns, message) of a simulated sequence."""
-    from rangereg_ros.bag import pose_message
     sensor = seq.sensor
     for sc in seq.scans():
         ns = int(round(sc.stamp * 1e9))
@@ -57,7 +57,6 @@ def scan_records(seq: Sequence, ts, progress=None):
 
 
 def _scan_msg(sc: SimScan, seq: Sequence, ts, log_ns: int):
-    from rangereg_ros.bag import cloud_message, laserscan_message
     s = seq.sensor
     if s.planar:
         n = sc.ranges.size
@@ -77,8 +76,6 @@ def _scan_msg(sc: SimScan, seq: Sequence, ts, log_ns: int):
 def write_sequence(out, seq: Sequence, storage: str = 'sqlite3', tum=None,
                    progress=None) -> Path:
     """Write a simulated sequence to a bag folder ``out`` and its TUM file; returns its path."""
-    from rangereg_ros.bag import typestore, write_bag
-    from rangereg_ros.eval.trajectory import write_tum
     out = Path(out)
     if out.exists():
         raise FileExistsError(17, 'File exists (choose a new output path)', str(out))

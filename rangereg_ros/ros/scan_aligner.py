@@ -10,10 +10,9 @@ as ``rangereg odometry``). Interface (relative names, remappable):
 - out: ``~/pose`` (PoseStamped), ``~/odometry`` (Odometry with the core covariance),
   ``~/path`` (Path, bounded), ``~/residual`` (Float64 inlier RMSE [m]), ``~/residuals``
   (PointCloud2 x, y, z, residual, weight), ``/diagnostics``; with ``crosscheck.kiss_icp``
-  also ``~/crosscheck/pose`` and ``~/crosscheck/deviation``; with the nonrigid module
+  also ``~/crosscheck/pose`` and ``~/crosscheck/deviation``; after ``~/analyze_motion``
   ``~/motion_field`` and ``~/motion_markers``;
-- services: ``~/reset``, ``~/save_map`` and (nonrigid module present) ``~/analyze_motion``,
-  all std_srvs/Trigger.
+- services: ``~/reset``, ``~/save_map`` and ``~/analyze_motion``, all std_srvs/Trigger.
 
 Real time: the subscription callback only stores the newest message; one worker thread
 aligns it. A scan that arrives while another waits replaces it and is counted as skipped,
@@ -33,19 +32,22 @@ import time
 from typing import Any, Dict, List, Optional, Tuple
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import PoseStamped
+from geometry_msgs.msg import Point, PoseStamped
 from nav_msgs.msg import Odometry, Path
 import numpy as np
 from rangereg_ros.core.geometry import pose_from_xyzrpy, se3_log
+from rangereg_ros.core.io import load_model
 from rangereg_ros.core.nonrigid import analyze_motion
 from rangereg_ros.eval.crosscheck import KissIcpCrosscheck
 from rangereg_ros.odometry import guess_from_increment, NODE_DEFAULT_PRESET, ScanPipeline
 from rangereg_ros.core.types import ConfigError, RegistrationError
 from rangereg_ros import messages
+from rangereg_ros.odometry import diagnostics
 from rangereg_ros.odometry.node_config import Configs, NODE_SPECS, ParameterSchema, READ_ONLY
 from rangereg_ros.ros.parameters import current_values, declare_all, declare_preset
 from rcl_interfaces.msg import SetParametersResult
 import rclpy
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import (HistoryPolicy, QoSProfile, qos_profile_sensor_data,
                        ReliabilityPolicy)
@@ -53,11 +55,10 @@ from rclpy.task import Future
 from sensor_msgs.msg import LaserScan, PointCloud2
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
+from threadpoolctl import threadpool_limits
 from visualization_msgs.msg import Marker, MarkerArray
 
-
 NODE_NAME = 'scan_aligner'
-_OK, _WARN, _ERROR = 0, 1, 2   # DiagnosticStatus levels
 
 
 class ScanAligner(Node):
@@ -114,17 +115,17 @@ class ScanAligner(Node):
         if n['initial_guess.topic']:
             self.create_subscription(Odometry, n['initial_guess.topic'], self._on_odom, 50)
         self._diag_last = 0.0
-        self._diag_level = _OK
+        self._diag_level = diagnostics.OK
         self._last_error = ''
+        self._last_elapsed = 0.0
         self._crosscheck_dev = None
-        # motion analysis (issue 5)
+        # motion analysis (~/analyze_motion)
         self._prev_scan: Optional[Tuple[np.ndarray, np.ndarray]] = None   # (T_odom_sensor, pts)
         self._last_scan: Optional[Tuple[np.ndarray, np.ndarray]] = None
         self._motion_busy = False
-        if analyze_motion is not None:
-            self._field_pub = self.create_publisher(PointCloud2, '~/motion_field', 1)
-            self._marker_pub = self.create_publisher(MarkerArray, '~/motion_markers', 1)
-            self.create_service(Trigger, '~/analyze_motion', self._on_analyze_motion)
+        self._field_pub = self.create_publisher(PointCloud2, '~/motion_field', 1)
+        self._marker_pub = self.create_publisher(MarkerArray, '~/motion_markers', 1)
+        self.create_service(Trigger, '~/analyze_motion', self._on_analyze_motion)
         self._worker = threading.Thread(target=self._work, name='scan_aligner_worker',
                                         daemon=True)
         self._worker.start()
@@ -145,7 +146,6 @@ class ScanAligner(Node):
             if self._candidate.pipeline.reference == 'model' and (
                     self._candidate.pipeline.model_path != self.configs.pipeline.model_path
                     or self.configs.pipeline.reference != 'model'):
-                from rangereg_ros.core.io import load_model
                 self._candidate_model = load_model(self._candidate.pipeline.model_path)
             else:
                 self._candidate_model = None
@@ -342,9 +342,8 @@ class ScanAligner(Node):
         with self._lock:
             self._path.append(ps)
             poses = list(self._path)
-        # rclpy converts every pose of a Path in Python on each publish (68 ms for 5000 poses
-        # on the 2-core bench machine) and builds ~/residuals from every matched point, so
-        # both are only built when someone listens
+        # rclpy converts every pose of a Path in Python on each publish, and ~/residuals holds
+        # every matched point, so both are only built when someone listens
         if self._path_pub.get_subscription_count() > 0:
             path = Path()
             path.header = ps.header
@@ -369,56 +368,22 @@ class ScanAligner(Node):
 
     def _publish_diagnostics(self, res, force: bool = False) -> None:
         n = self.configs.node
+        d = diagnostics.diagnose(
+            res, diagnostics.Thresholds.from_params(n), counters=self.stats,
+            last_error=self._last_error, processing_time_s=self._last_elapsed,
+            map_points=len(self.pipeline.map),
+            crosscheck_deviation=self._crosscheck_dev if n['crosscheck.kiss_icp'] else None)
         now = time.monotonic()
+        if not diagnostics.due(d.level, self._diag_level, now - self._diag_last,
+                               n['diagnostics.period'], force):
+            return
+        self._diag_last, self._diag_level = now, d.level
         status = DiagnosticStatus()
         status.name = f'{self.get_name()}: scan alignment'
         status.hardware_id = self.get_fully_qualified_name()
-        level, reasons = _OK, []
-        values: Dict[str, Any] = dict(self.stats)
-        reg = res.registration if res is not None else None
-        if res is None:
-            level = _ERROR
-            reasons.append(self._last_error or 'no scan aligned')
-        elif reg is not None:
-            values.update({
-                'rmse_m': reg.rmse, 'fitness': reg.fitness, 'iterations': reg.iterations,
-                'converged': reg.converged, 'correspondences': reg.num_correspondences,
-                'condition_number': reg.degeneracy.condition_number,
-                'degenerate': reg.degeneracy.degenerate,
-                'processing_time_ms': 1e3 * getattr(self, '_last_elapsed', 0.0),
-                'register_time_ms': 1e3 * res.timing['register'],
-                'map_points': len(self.pipeline.map)})
-            if reg.rmse > n['diagnostics.error_rmse'] \
-                    or reg.fitness < n['diagnostics.error_fitness']:
-                level = _ERROR
-                reasons.append(f'poor alignment (rmse {reg.rmse:.3f} m, fitness '
-                               f'{reg.fitness:.2f})')
-            elif reg.rmse > n['diagnostics.warn_rmse'] \
-                    or reg.fitness < n['diagnostics.warn_fitness']:
-                level = _WARN
-                reasons.append(f'weak alignment (rmse {reg.rmse:.3f} m, fitness '
-                               f'{reg.fitness:.2f})')
-            if not reg.converged:
-                level = max(level, _WARN)
-                reasons.append(f'not converged in {reg.iterations} iterations')
-            if reg.degeneracy.degenerate:
-                level = max(level, _WARN)
-                reasons.append(f'degenerate geometry (condition number '
-                               f'{reg.degeneracy.condition_number:.3g})')
-        else:
-            reasons.append('first scan: tracking started')
-        if self._crosscheck_dev is not None and n['crosscheck.kiss_icp']:
-            values['crosscheck_deviation_m'] = self._crosscheck_dev
-            if self._crosscheck_dev > n['crosscheck.threshold']:
-                level = max(level, _WARN)
-                reasons.append(f'kiss-icp disagrees by {self._crosscheck_dev:.3f} m')
-        if not force and level == self._diag_level \
-                and now - self._diag_last < n['diagnostics.period']:
-            return
-        self._diag_last, self._diag_level = now, level
-        status.level = bytes([level]) if isinstance(status.level, bytes) else level
-        status.message = '; '.join(reasons) if reasons else 'ok'
-        status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
+        status.level = bytes([d.level]) if isinstance(status.level, bytes) else d.level
+        status.message = d.message
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in d.values.items()]
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
         arr.status = [status]
@@ -456,7 +421,7 @@ class ScanAligner(Node):
         return response
 
     async def _on_analyze_motion(self, request, response):
-        """Analyse the nonrigid motion off the executor thread (issue 5)."""
+        """Analyse the nonrigid motion off the executor thread."""
         with self._lock:
             if self._motion_busy:
                 response.success = False
@@ -510,39 +475,13 @@ class ScanAligner(Node):
 
     def _publish_motion(self, result, stamp) -> None:
         frame = self.configs.node['odom_frame']
-        fields = result.fields()
-        cloud = messages.make_cloud(fields)
+        cloud = messages.make_cloud(result.fields(), dtype=np.float32)
         cloud.header.stamp = stamp
         cloud.header.frame_id = frame
         self._field_pub.publish(cloud)
-        markers = MarkerArray()
-        clear = Marker()
-        clear.action = Marker.DELETEALL
-        markers.markers.append(clear)
-        n = result.points.shape[0]
-        step = max(1, n // int(self.configs.node['motion.max_markers']))
-        mag = result.magnitude
-        scale = float(mag.max()) if mag.size and mag.max() > 0 else 1.0
-        from geometry_msgs.msg import Point
-        for i, idx in enumerate(range(0, n, step)):
-            m = Marker()
-            m.header.stamp = stamp
-            m.header.frame_id = frame
-            m.ns = 'motion'
-            m.id = i
-            m.type = Marker.ARROW
-            m.action = Marker.ADD
-            p0, d = result.points[idx], result.displacement[idx]
-            m.points = [Point(x=float(p0[0]), y=float(p0[1]), z=float(p0[2])),
-                        Point(x=float(p0[0] + d[0]), y=float(p0[1] + d[1]),
-                              z=float(p0[2] + d[2]))]
-            m.scale.x, m.scale.y, m.scale.z = 0.2 * scale / 10, 0.4 * scale / 10, 0.0
-            m.color.r = float(mag[idx] / scale)
-            m.color.b = 1.0 - m.color.r
-            m.color.a = 1.0
-            m.pose.orientation.w = 1.0
-            markers.markers.append(m)
-        self._marker_pub.publish(markers)
+        self._marker_pub.publish(messages.motion_markers(
+            result.points, result.displacement, stamp, frame,
+            int(self.configs.node['motion.max_markers']), MarkerArray, Marker, Point))
 
     def destroy_node(self) -> None:
         with self._cv:
@@ -561,52 +500,13 @@ def _in_odom(scan: Optional[Tuple[np.ndarray, np.ndarray]]) -> Optional[np.ndarr
     return points @ np.ascontiguousarray(T_odom_sensor[:3, :3].T) + T_odom_sensor[:3, 3]
 
 
-_BLAS_SET_THREADS = ('openblas_set_num_threads', 'openblas_set_num_threads64_',
-                     'scipy_openblas_set_num_threads', 'scipy_openblas_set_num_threads64_')
-
-
-def limit_blas_threads(num_threads: int = 1) -> int:
-    """
-    Set the thread count of every OpenBLAS loaded in this process; return how many were set.
-
-    The node's matrix products are tall and thin ((N, 3) @ (3, 3), 6x6 normal equations), which
-    threading does not speed up; but OpenBLAS' threads spin after each call and compete with the
-    executor thread and the sensor driver for the cores. On the shared 2-core machine,
-    ``bench/node_throughput.py --duration 60`` went from 301 to 433 of 600 scans processed
-    (node time per scan p50 210 -> 136 ms, latency p50 249 -> 172 ms) with this. Called
-    by :func:`main` unless ``OPENBLAS_NUM_THREADS`` or ``OMP_NUM_THREADS`` is set (numpy is
-    imported before ``main`` runs, so setting the variable here would have no effect).
-    """
-    import ctypes
-    paths = set()
-    try:
-        with open('/proc/self/maps') as maps:
-            for line in maps:
-                path = line.rsplit(None, 1)[-1]
-                if 'openblas' in os.path.basename(path).lower() and '.so' in path:
-                    paths.add(path)
-    except OSError:     # not Linux: leave the defaults
-        return 0
-    done = 0
-    for path in sorted(paths):
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for name in _BLAS_SET_THREADS:
-            fn = getattr(lib, name, None)
-            if fn is not None:
-                fn(ctypes.c_int(num_threads))
-                done += 1
-                break
-    return done
-
-
 def main(args: Optional[List[str]] = None) -> int:
     """Entry point (``ros2 run rangereg_ros scan_aligner``)."""
     if not (os.environ.get('OPENBLAS_NUM_THREADS') or os.environ.get('OMP_NUM_THREADS')):
-        import scipy.linalg  # noqa: F401 - load scipy's own OpenBLAS so that it is limited too
-        limit_blas_threads(1)
+        # The node's products are tall and thin ((N, 3) @ (3, 3), 6x6 normal equations), which
+        # BLAS threads do not speed up, while their spinning competes with the executor and
+        # the sensor driver for the cores. numpy's and scipy's BLAS are loaded by now.
+        threadpool_limits(limits=1, user_api='blas')
     rclpy.init(args=args)
     node = None
     try:
@@ -615,7 +515,6 @@ def main(args: Optional[List[str]] = None) -> int:
         except (ConfigError, ValueError, OSError) as err:
             print(f'scan_aligner: error: {err}', file=sys.stderr)
             return 2
-        from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
         executor = MultiThreadedExecutor(num_threads=2)
         executor.add_node(node)
         try:

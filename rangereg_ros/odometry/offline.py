@@ -1,0 +1,189 @@
+"""
+The node's pipeline offline: scans from a bag or a folder, through :class:`ScanPipeline`.
+
+:func:`open_input` lists the scans of a rosbag2 / ROS 1 bag (decoded by the node's
+converters) or of a folder of scan files (read by the core readers); :func:`run_pipeline`
+aligns them one after the other, as the node would, optionally with the kiss-icp
+cross-check on the same decoded scans. No ROS client library is needed; ``configs`` is the
+node's configuration (``.registration``, ``.pipeline``, ``.node``) as the node builds it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+import time
+from typing import Callable, Iterable, Iterator, List, Optional, Tuple
+import warnings
+
+import numpy as np
+from rangereg_ros.bag import is_bag, read_scans, scan_count
+from rangereg_ros.core.io import CLOUD_EXTENSIONS, read_cloud
+from rangereg_ros.core.types import FileFormatError, RegistrationError
+from rangereg_ros.eval.crosscheck import KissIcpCrosscheck
+
+from .pipeline import ScanPipeline
+
+SkipCallback = Callable[[str], None]
+
+
+@dataclass
+class InputScan:
+    """One scan of the input: points in the sensor frame, optional per-point times."""
+
+    index: int
+    stamp_s: float
+    points: np.ndarray
+    times: Optional[np.ndarray]
+    name: str
+    error: str = ''          # set (points empty) when the scan could not be read
+
+
+@dataclass
+class OdometryRun:
+    """Trajectory of one run (ours and optionally kiss-icp's) with timings and counts."""
+
+    stamps: List[float] = field(default_factory=list)
+    poses: List[np.ndarray] = field(default_factory=list)
+    seconds: List[float] = field(default_factory=list)
+    kiss_stamps: List[float] = field(default_factory=list)
+    kiss_poses: List[np.ndarray] = field(default_factory=list)
+    kiss_seconds: List[float] = field(default_factory=list)
+    skipped: List[str] = field(default_factory=list)
+    total_input: int = 0
+
+    @property
+    def ms_per_scan(self) -> float:
+        return 1000.0 * float(np.mean(self.seconds)) if self.seconds else float('nan')
+
+    @property
+    def kiss_ms_per_scan(self) -> float:
+        return 1000.0 * float(np.mean(self.kiss_seconds)) if self.kiss_seconds else float('nan')
+
+
+def _warn(msg: str) -> None:
+    warnings.warn(msg, stacklevel=3)
+
+
+# --------------------------------------------------------------------------------------------
+# Inputs
+# --------------------------------------------------------------------------------------------
+
+def folder_scans(folder: Path, scan_rate: float) -> Tuple[int, Iterator[InputScan]]:
+    """
+    List a folder's scans (sorted by name) and read them lazily with the core reader.
+
+    Scan ``i`` is stamped ``i / scan_rate``; an unreadable file yields an
+    :class:`InputScan` with ``error`` set.
+    """
+    exts = {e.lower() for e in CLOUD_EXTENSIONS}
+    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in exts)
+    if not files:
+        raise FileFormatError(f'{folder}: no scan files ({", ".join(sorted(exts))})')
+
+    def gen():
+        for i, f in enumerate(files):
+            try:
+                cloud = read_cloud(f)
+            except (FileFormatError, OSError, ValueError) as err:
+                yield InputScan(i, i / scan_rate, np.zeros((0, 3)), None, f.name,
+                                error=f'{f.name}: {err}; skipped')
+                continue
+            times = None
+            for name in ('time', 't', 'timestamp'):
+                if name in cloud.fields:
+                    times = np.asarray(cloud.fields[name], dtype=float).reshape(-1)
+                    break
+            yield InputScan(i, i / scan_rate, cloud.points, times, f.name)
+    return len(files), gen()
+
+
+def bag_scans(path: Path, topic: Optional[str], with_times: bool,
+              on_skip: SkipCallback = _warn) -> Tuple[int, Iterator[InputScan]]:
+    """Count and lazily decode the scans of a bag's scan topic (undecodable ones skipped)."""
+    name, total = scan_count(path, topic)
+
+    def gen():
+        for s in read_scans(path, name, with_times, on_skip=lambda i, r: on_skip(r)):
+            yield InputScan(s.index, s.stamp_s, s.points, s.times, f'{name}[{s.index}]')
+    return total, gen()
+
+
+def open_input(path, topic: Optional[str] = None, with_times: bool = True,
+               scan_rate: float = 10.0, on_skip: SkipCallback = _warn
+               ) -> Tuple[int, Iterator[InputScan]]:
+    """Return the scan count and the scans of a bag or a folder of scan files."""
+    p = Path(path).expanduser()
+    if not p.exists():
+        raise FileNotFoundError(2, 'No such file or directory', str(p))
+    looks_like_bag = is_bag(p) or p.suffix in ('.bag', '.db3', '.mcap') or (
+        p.is_dir() and (any(p.glob('*.db3')) or any(p.glob('*.mcap'))))
+    if looks_like_bag:
+        return bag_scans(p, topic, with_times, on_skip)
+    if p.is_dir():
+        if topic:
+            raise ValueError(f'a topic applies to bags, but {p} is a folder of scans')
+        if not scan_rate > 0:
+            raise ValueError(f'the scan rate must be > 0, got {scan_rate}')
+        return folder_scans(p, scan_rate)
+    raise FileFormatError(f'{p}: not a bag or a folder of scans')
+
+
+# --------------------------------------------------------------------------------------------
+# The run
+# --------------------------------------------------------------------------------------------
+
+ProgressCallback = Callable[[int, int, OdometryRun], None]
+
+
+def run_pipeline(scans: Iterable[InputScan], configs, crosscheck: bool = False,
+                 total: int = 0, progress: Optional[ProgressCallback] = None,
+                 on_skip: SkipCallback = _warn, limit: int = 0,
+                 kiss_voxel: Optional[float] = None) -> OdometryRun:
+    """Process scans with the node's ScanPipeline (and kiss-icp); returns the trajectories."""
+    pipe = ScanPipeline(configs.registration, configs.pipeline)
+    p = configs.pipeline
+    out = OdometryRun()
+    kiss = None
+    for scan in scans:
+        if limit and out.total_input >= limit:
+            break
+        out.total_input += 1
+        if scan.error:
+            out.skipped.append(scan.error)
+            on_skip(scan.error)
+            continue
+        t0 = time.perf_counter()
+        res = None
+        try:
+            res = pipe.process(scan.points, scan.stamp_s, times=scan.times)
+        except (ValueError, RegistrationError) as err:
+            msg = f'{scan.name} at {scan.stamp_s:.3f} s: {err}; skipped'
+            out.skipped.append(msg)
+            on_skip(msg)
+        if res is not None:
+            out.seconds.append(time.perf_counter() - t0)
+            out.stamps.append(res.stamp_s)
+            out.poses.append(res.T_odom_sensor)
+        # kiss-icp sees every decoded scan, whether or not ours aligned it.
+        if crosscheck and scan.points.shape[0] > 0:
+            use_t = p.deskew and scan.times is not None
+            if kiss is None:
+                voxel = kiss_voxel or configs.node.get('crosscheck.voxel_size') or \
+                    p.max_range / 100.0
+                kiss = KissIcpCrosscheck(max_range=p.max_range, min_range=p.min_range,
+                                         voxel_size=voxel, deskew=use_t)
+            anchor = res.T_odom_sensor if res is not None else (
+                pipe.pose if pipe.pose is not None else pipe.T_initial)
+            t1 = time.perf_counter()
+            try:
+                T, _, _ = kiss.update(scan.points, anchor, scan.times if use_t else None)
+            except (RuntimeError, ValueError) as err:
+                on_skip(f'{scan.name}: kiss-icp failed ({err})')
+                continue
+            out.kiss_seconds.append(time.perf_counter() - t1)
+            out.kiss_stamps.append(scan.stamp_s)
+            out.kiss_poses.append(T)
+        if progress is not None:
+            progress(out.total_input, total, out)
+    return out
