@@ -30,7 +30,7 @@ test: build
 
 demo: build
 	set +u; . $(VENV)/bin/activate && . install/setup.bash && \
-	    python -m rangereg_ros.demo
+	    python -m rangereg_ros.ros.demo
 
 # Peers for benchmarks only (never runtime dependencies).
 bench-venv:

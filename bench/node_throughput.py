@@ -17,7 +17,7 @@ on each scan, so that their milliseconds per scan are compared under the same ma
         [--live-scans]
 
 The clouds are generated before the timed run (``--live-scans`` generates each while
-publishing, which takes the publisher most of a core on a 2-core machine).
+publishing, which costs the publisher most of a core).
 """
 
 from __future__ import annotations
@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import os
 from pathlib import Path
-import signal
 import subprocess
 import sys
 import threading
@@ -39,11 +38,12 @@ sys.path.insert(0, str(REPO))
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from geometry_msgs.msg import PoseStamped  # noqa: E402
 from rangereg_ros import messages  # noqa: E402
-from rangereg_ros.core.config import read_yaml_config  # noqa: E402
+from rangereg_ros.core.config import flatten, read_yaml_config  # noqa: E402
 from rangereg_ros.core.geometry import invert, pose_from_xyzrpy, transform_error  # noqa: E402
 from rangereg_ros.eval.crosscheck import KissIcpCrosscheck  # noqa: E402
 from rangereg_ros.odometry import ScanPipeline  # noqa: E402
 from rangereg_ros.odometry.node_config import node_configs  # noqa: E402
+from rangereg_ros.ros.demo import hermetic_env, stop_node  # noqa: E402
 import rclpy  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.qos import qos_profile_sensor_data  # noqa: E402
@@ -101,21 +101,11 @@ def rss_kib(pid: int, key: str = 'VmRSS') -> int:
     return 0
 
 
-def _flat(nested, prefix=''):
-    out = {}
-    for k, v in nested.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f'{prefix}{k}.'))
-        else:
-            out[prefix + k] = v
-    return out
-
-
 def offline(args, street: 'Street', n: int) -> None:
     """Our pipeline (same parameters as the node) and kiss-icp on the same scans, in turn."""
     if not (os.environ.get('OPENBLAS_NUM_THREADS') or os.environ.get('OMP_NUM_THREADS')):
         threadpool_limits(limits=1, user_api='blas')     # as the node does (scan_aligner.main)
-    params = _flat(read_yaml_config(Path(args.params_file)))
+    params = flatten(read_yaml_config(Path(args.params_file)))
     for kv in args.set:
         k, v = kv.split(':=', 1)
         params[k] = yaml.safe_load(v)
@@ -174,11 +164,7 @@ def main() -> int:
     args = ap.parse_args()
     load0 = os.getloadavg()
 
-    env = dict(os.environ)
-    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    env.setdefault('ROS_DOMAIN_ID', str(1 + os.getpid() % 100))
-    env.setdefault('FASTRTPS_DEFAULT_PROFILES_FILE',
-                   str(REPO / 'config' / 'fastdds_large_clouds.xml'))
+    env = hermetic_env()
     env['PYTHONPATH'] = str(REPO) + os.pathsep + env.get('PYTHONPATH', '')
     os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID',
                                            'FASTRTPS_DEFAULT_PROFILES_FILE')})
@@ -284,11 +270,7 @@ def main() -> int:
     while time.monotonic() < end:
         executor.spin_once(timeout_sec=0.05)
     peak = rss_kib(node_proc.pid, 'VmHWM')
-    node_proc.send_signal(signal.SIGINT)
-    try:
-        node_proc.wait(timeout=20)
-    except subprocess.TimeoutExpired:
-        node_proc.kill()
+    stop_node(node_proc)
     executor.shutdown()
     node.destroy_node()
     rclpy.try_shutdown()

@@ -1,8 +1,8 @@
 """LiDAR odometry benchmark: our presets and kiss-icp over the same sequences, in one run.
 
 Sequences: simulated street and indoor (VLP-16; static scans and scans swept while moving,
-with deskewing on for both methods), and the real outdoor pair in
-../shared/data/koide3_gicp_outdoor_pair (two scans; the reference T_target_source of
+with deskewing on for both methods), and the real outdoor pair koide3_gicp_outdoor_pair of
+the shared data (two scans; the reference T_target_source of
 small_gicp replaces drift). Prints per sequence and method: KITTI drift (% and deg/100 m;
 shorter segments when the run is under 100 m, as the evaluator says), ATE (aligned RMSE),
 milliseconds per scan and our time relative to kiss-icp's, measured in this process.
@@ -21,10 +21,12 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-DATA = REPO.parent / 'shared' / 'data'
 
-from rangereg_ros.cli.odometry import InputScan, node_configs, run_pipeline  # noqa: E402
+from common import DATA  # noqa: E402
 from rangereg_ros.core.geometry import transform_error  # noqa: E402
+from rangereg_ros.core.io import read_cloud  # noqa: E402
+from rangereg_ros.odometry.node_config import node_configs  # noqa: E402
+from rangereg_ros.odometry.offline import InputScan, run_pipeline  # noqa: E402
 from rangereg_ros.sim.simulate import make_sequence  # noqa: E402
 from rangereg_ros.eval.trajectory import evaluate, Trajectory  # noqa: E402
 
@@ -100,7 +102,6 @@ def main() -> int:
         notes.append(f'{name}: {rows[0][1].drift["note"]} ({time.monotonic() - t0:.0f} s)')
         sys.stdout.flush()
     if wanted is None or 'outdoor_pair' in wanted:
-        from rangereg_ros.core.io import read_cloud
         d = DATA / 'koide3_gicp_outdoor_pair'
         target = read_cloud(d / '251370668.pcd').points
         source = read_cloud(d / '251371071.pcd').points

@@ -330,23 +330,18 @@ def write_bag(path, records, storage: str = 'sqlite3', typestore=None) -> int:
     if p.exists():
         raise FileExistsError(17, 'File exists (choose a new output path)', str(p))
     ts = typestore or _typestore('ros1' if storage == 'ros1' else 'ros2')
+    if storage == 'ros1':
+        writer, serialize = Writer1(p), ts.serialize_ros1
+    else:
+        plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
+        writer, serialize = Writer(p, version=9, storage_plugin=plugin), ts.serialize_cdr
     conns: Dict[Tuple[str, str], Any] = {}
     n = 0
-    if storage == 'ros1':
-        with Writer1(p) as w:
-            for topic, msgtype, t_ns, msg in records:
-                key = (topic, msgtype)
-                if key not in conns:
-                    conns[key] = w.add_connection(topic, msgtype, typestore=ts)
-                w.write(conns[key], int(t_ns), bytes(ts.serialize_ros1(msg, msgtype)))
-                n += 1
-        return n
-    plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
-    with Writer(p, version=9, storage_plugin=plugin) as w:
+    with writer as w:
         for topic, msgtype, t_ns, msg in records:
             key = (topic, msgtype)
             if key not in conns:
                 conns[key] = w.add_connection(topic, msgtype, typestore=ts)
-            w.write(conns[key], int(t_ns), bytes(ts.serialize_cdr(msg, msgtype)))
+            w.write(conns[key], int(t_ns), bytes(serialize(msg, msgtype)))
             n += 1
     return n

@@ -10,7 +10,7 @@ import time
 import numpy as np
 from rangereg_ros.bag import read_scans
 from rangereg_ros.cli.simulate import write_sequence
-from rangereg_ros.demo import hermetic_env, play_into_node
+from rangereg_ros.ros.demo import hermetic_env, play_into_node
 from rangereg_ros.odometry import NODE_DEFAULT_PRESET
 from rangereg_ros.odometry.node_config import node_configs
 from rangereg_ros.odometry.offline import InputScan, run_pipeline

@@ -24,7 +24,6 @@ from rangereg_ros.eval.trajectory import (deviation, evaluate, read_trajectory, 
                                           write_trajectory)
 from rangereg_ros.odometry import NODE_DEFAULT_PRESET
 from rangereg_ros.odometry.node_config import node_configs
-from rangereg_ros.odometry.offline import InputScan  # noqa: F401 - re-exported (old location)
 from rangereg_ros.odometry.offline import open_input, OdometryRun, run_pipeline
 
 

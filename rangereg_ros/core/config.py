@@ -464,6 +464,17 @@ class RegistrationConfig:
                 f'solver={self.solver}, dof={self.dof}, scales={list(self.schedule.scales)})')
 
 
+def flatten(nested: Dict[str, Any], prefix: str = '') -> Dict[str, Any]:
+    """Flatten nested mappings to dotted keys: ``{'a': {'b': 1}}`` -> ``{'a.b': 1}``."""
+    out: Dict[str, Any] = {}
+    for k, v in nested.items():
+        if isinstance(v, dict):
+            out.update(flatten(v, f'{prefix}{k}.'))
+        else:
+            out[f'{prefix}{k}'] = v
+    return out
+
+
 def unflatten(flat: Dict[str, Any]) -> Dict[str, Any]:
     """``{'a.b.c': 1}`` -> ``{'a': {'b': {'c': 1}}}``."""
     out: Dict[str, Any] = {}

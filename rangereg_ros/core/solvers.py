@@ -82,6 +82,17 @@ def _centred(p: Points, q: Points, w: FloatArray):
     return p - pc, q - qc, pc, qc
 
 
+def _pairs_in(p, q, w, planar: bool):
+    """Float arrays of the paired points and weights (unit weights when None); planar: z = 0."""
+    p = np.array(p, dtype=float)
+    q = np.array(q, dtype=float)
+    w = np.ones(len(p)) if w is None else np.asarray(w, dtype=float)
+    if planar:
+        p[:, 2] = 0.0
+        q[:, 2] = 0.0
+    return p, q, w
+
+
 class _ClosedForm(Solver):
     closed_form = True
     planar = True
@@ -91,13 +102,7 @@ class _ClosedForm(Solver):
 
     def solve(self, p: Points, q: Points, w=None, planar: bool = False) -> Transform:
         """Weighted least-squares rigid motion ``T`` minimising ``sum w |T p - q|^2``."""
-        p = np.asarray(p, dtype=float)
-        q = np.asarray(q, dtype=float)
-        w = np.ones(len(p)) if w is None else np.asarray(w, dtype=float)
-        if planar:
-            p, q = p.copy(), q.copy()
-            p[:, 2] = 0.0
-            q[:, 2] = 0.0
+        p, q, w = _pairs_in(p, q, w, planar)
         p0, q0, pc, qc = _centred(p, q, w)
         R = self.rotation(p0, q0, w)
         if planar:
@@ -207,13 +212,7 @@ class DualQuaternionSolver(_ClosedForm):
         raise NotImplementedError
 
     def solve(self, p, q, w=None, planar=False):
-        p = np.asarray(p, dtype=float)
-        q = np.asarray(q, dtype=float)
-        w = np.ones(len(p)) if w is None else np.asarray(w, dtype=float)
-        if planar:
-            p, q = p.copy(), q.copy()
-            p[:, 2] = 0.0
-            q[:, 2] = 0.0
+        p, q, w = _pairs_in(p, q, w, planar)
         sw = float(np.sum(w))
         if not sw > 0:
             raise RegistrationError('all correspondence weights are zero')

@@ -3,7 +3,10 @@ Odometry over a stream of scans: the layer between the registration core and the
 
 :mod:`.pipeline` (``ScanPipeline``, one scan at a time, the node's and the offline tool's
 code path), :mod:`.local_map` (the bounded voxel map), :mod:`.motion` (prediction and
-deskewing), :mod:`.config` (its configuration). No ROS imports.
+deskewing), :mod:`.config` (the pipeline's configuration), :mod:`.node_config` (the node's
+whole parameter schema as plain data), :mod:`.diagnostics` (the diagnostics policy, a pure
+function of a result) and :mod:`.offline` (scans from bags and folders through the pipeline,
+as ``rangereg odometry``). No ROS imports.
 """
 
 from .config import LocalMapConfig, NODE_DEFAULT_PRESET, PipelineConfig

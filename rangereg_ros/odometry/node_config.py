@@ -16,7 +16,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Dict, List, Optional, Sequence
 
-from rangereg_ros.core.config import (default_config, DEFAULT_PRESET, ParamSpec, plain_value,
+from rangereg_ros.core.config import (default_config, DEFAULT_PRESET, flatten, ParamSpec,
+                                      plain_value,
                                       read_yaml_config, RegistrationConfig, resolve_preset,
                                       section_specs, split_core_keys, unflatten)
 from rangereg_ros.core.nonrigid import MotionConfig
@@ -86,16 +87,6 @@ class Configs:
     node: Dict[str, Any]        # node-level values by dotted name
 
 
-def _flat(nested: Dict[str, Any], prefix: str = '') -> Dict[str, Any]:
-    out: Dict[str, Any] = {}
-    for k, v in nested.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f'{prefix}{k}.'))
-        else:
-            out[f'{prefix}{k}'] = v
-    return out
-
-
 class ParameterSchema:
     """
     The node's full parameter set for one preset: specs, defaults and validation.
@@ -121,7 +112,7 @@ class ParameterSchema:
         node_defaults = {s.name: s.default for s in node_specs}
         motion_values: Dict[str, Any] = {}
         self.unknown_preset_keys: List[str] = []
-        for k, v in _flat({k: v for k, v in rest.items() if k not in pkeys}).items():
+        for k, v in flatten({k: v for k, v in rest.items() if k not in pkeys}).items():
             if k in node_defaults:          # node keys first: motion.reference is the node's
                 node_defaults[k] = v
             elif k.startswith('motion.'):

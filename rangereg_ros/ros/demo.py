@@ -176,7 +176,7 @@ def play_into_node(bag: Path, node_params: List[str], workdir: Path, rate: float
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    ap = argparse.ArgumentParser(prog='python -m rangereg_ros.demo', description=__doc__)
+    ap = argparse.ArgumentParser(prog='python -m rangereg_ros.ros.demo', description=__doc__)
     ap.add_argument('--frames', type=int, default=30)
     ap.add_argument('--scene', default='street')
     ap.add_argument('--sensor', default='vlp16')
