@@ -20,6 +20,9 @@
   <exec_depend>nav_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>visualization_msgs</exec_depend>
+  <!-- /tf and /tf_static; tf2_ros is used when installed (optional, not required).
+       Where tf2_msgs is missing (PyPI-only ROS) `make` generates it from interfaces/. -->
+  <exec_depend>tf2_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-threadpoolctl</exec_depend>

@@ -37,3 +37,12 @@
     crosscheck:
       kiss_icp: false
       threshold: 0.5
+    base_frame: base_link
+    publish_tf: true
+    invert_tf: false
+    extrinsic:
+      timeout: 1.0
+    covariance:
+      min_variance: 1.0e-06
+    visualization:
+      local_map_period: 1.0

@@ -20,3 +20,12 @@
     diagnostics:
       warn_rmse: 0.05
       error_rmse: 0.3
+    base_frame: base_link
+    publish_tf: true
+    invert_tf: false
+    extrinsic:
+      timeout: 1.0
+    covariance:
+      min_variance: 1.0e-06
+    visualization:
+      local_map_period: 1.0

@@ -10,3 +10,13 @@
     min_range: 0.5
     max_range: 100.0
     motion_prior: constant_velocity
+    base_frame: base_link
+    publish_tf: true
+    invert_tf: false
+    extrinsic:
+      timeout: 1.0
+    covariance:
+      min_variance: 1.0e-06
+    visualization:
+      local_map_period: 1.0
+    map_frame: map

@@ -6,31 +6,38 @@ import json
 import math
 import time
 
-from conftest import assert_transform_close, DATA_DIR
+from conftest import assert_transform_close, DATA_DIR, pose
+from conftest import room_scan as box_scan
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseStamped
+from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped, TransformStamped
 from nav_msgs.msg import Odometry, Path
 import numpy as np
 import pytest
 from rangereg_ros.core.geometry import invert, transform_points
 from rangereg_ros.core.geometry import pose_from_xyzrpy
+from rangereg_ros.core.io import write_ply
 from rangereg_ros.odometry import ScanPipeline
 from rangereg_ros.core.types import ConfigError
 from rangereg_ros import messages
 from rangereg_ros.ros.scan_aligner import ScanAligner
+from rangereg_ros.ros.tf_io import fill_transform, STATIC_QOS
 from rcl_interfaces.msg import ParameterType
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import LaserScan, PointCloud2, PointField
 from std_msgs.msg import Float64, Header
 from std_srvs.srv import Trigger
+from tf2_msgs.msg import TFMessage
 from visualization_msgs.msg import MarkerArray
 
 NS = '/test_node'
 OUTDOOR = DATA_DIR / 'koide3_gicp_outdoor_pair'
-FAST = [Parameter('preset', value='point_to_plane'), Parameter('diagnostics.period', value=0.0)]
+# no /tf_static in most tests: identity extrinsic at once (base_link poses = sensor poses)
+FAST = [Parameter('preset', value='point_to_plane'), Parameter('diagnostics.period', value=0.0),
+        Parameter('extrinsic.timeout', value=0.0)]
 
 
 # --------------------------------------------------------------------------- scenes
@@ -102,6 +109,8 @@ class Harness:
             self.probe.create_subscription(typ, base + topic[1:], self.got[key].append, 50)
         self.probe.create_subscription(DiagnosticArray, '/diagnostics',
                                        self.got['diagnostics'].append, 50)
+        self.got['tf'] = []
+        self.probe.create_subscription(TFMessage, '/tf', self.got['tf'].append, 100)
         self.points_pub = self.probe.create_publisher(PointCloud2, f'{namespace}/points', 10)
         self.scan_pub = self.probe.create_publisher(LaserScan, f'{namespace}/scan', 10)
         self.spin_until(lambda: self.points_pub.get_subscription_count() > 0
@@ -118,7 +127,8 @@ class Harness:
         before = self.node.stats['received']
         (self.scan_pub if isinstance(msg, LaserScan) else self.points_pub).publish(msg)
         self.spin_until(lambda: self.node.stats['received'] > before)
-        assert self.node.wait_idle(30.0)
+        # spin while the node works (it may wait for /tf_static, which needs the executor)
+        self.spin_until(lambda: self.node.wait_idle(0.0), timeout=30.0)
         self.spin_until(lambda: True)
         for _ in range(5):
             self.executor.spin_once(timeout_sec=0.01)
@@ -169,7 +179,8 @@ def make(context):
 def test_outdoor_lidar_pair_pose_matches_ground_truth(make, reference):
     target, source = read_pcd(OUTDOOR / '251370668.pcd'), read_pcd(OUTDOOR / '251371071.pcd')
     T_gt = np.loadtxt(OUTDOOR / 'T_target_source.txt')
-    h = make([Parameter('reference', value=reference),
+    # base_frame '' publishes the scan frame's own pose (no extrinsic needed)
+    h = make([Parameter('reference', value=reference), Parameter('base_frame', value=''),
               Parameter('diagnostics.period', value=0.0)])
     T0 = h.feed_pose(cloud(target, 100.0))
     np.testing.assert_allclose(T0, np.eye(4), atol=1e-12)
@@ -407,7 +418,8 @@ def test_partly_nan_cloud_and_empty_frame_id_are_handled(make, rng):
     T = h.feed_pose(cloud(pts, 1.1, frame=''))
     assert_transform_close(T, invert(sensor_pose(0)) @ sensor_pose(1), 0.01, 0.1)
     h.spin_until(lambda: len(h.got['odometry']) >= 2)
-    assert h.got['odometry'][-1].child_frame_id == 'base_scan'
+    assert h.got['odometry'][-1].child_frame_id == 'base_link'
+    assert ('base_link', 'base_scan') in h.node._extrinsic_missing   # the empty frame's name
     assert h.node.last_result.num_valid < 0.7 * 6000
 
 
@@ -542,3 +554,280 @@ def test_kiss_icp_crosscheck_publishes_pose_and_deviation(make, rng):
     assert_transform_close(T_kiss, invert(sensor_pose(0)) @ sensor_pose(3), 0.05, 0.5)
     values = {kv.key for kv in h.got['diagnostics'][-1].status[0].values}
     assert 'crosscheck_deviation_m' in values
+
+
+# --------------------------------------------------------------------------- frames and TF
+# the LiDAR on a mast, pitched down and turned: T_base_sensor through base_link -> mast -> lidar
+T_BASE_MAST = pose(0.2, 0.0, 0.6, yaw=0.4)
+T_MAST_LIDAR = pose(0.1, -0.05, 0.3, pitch=0.15, yaw=0.3)
+X = T_BASE_MAST @ T_MAST_LIDAR
+
+
+def static_tf(*chain):
+    msg = TFMessage()
+    for parent, child, T in chain:
+        ts = TransformStamped(child_frame_id=child)
+        ts.header.frame_id = parent
+        fill_transform(T, ts.transform)
+        msg.transforms.append(ts)
+    return msg
+
+
+MOUNT = static_tf(('base_link', 'mast', T_BASE_MAST), ('mast', 'lidar', T_MAST_LIDAR))
+
+
+def latest_tf(h, parent, child):
+    for msg in reversed(h.got['tf']):
+        for ts in msg.transforms:
+            if ts.header.frame_id == parent and ts.child_frame_id == child:
+                t, q = ts.transform.translation, ts.transform.rotation
+                p = PoseStamped().pose
+                p.position.x, p.position.y, p.position.z = t.x, t.y, t.z
+                p.orientation = q
+                return messages.stamp_to_sec(ts.header.stamp), messages.pose_to_matrix(p)
+    return None
+
+
+def base_truth(i):
+    """Return odom -> base_link for room scan i (the base motion since scan 0)."""
+    return X @ invert(sensor_pose(0)) @ sensor_pose(i) @ invert(X)
+
+
+@pytest.mark.parametrize('when', ['before', 'after'])
+def test_static_extrinsic_gives_odom_to_base_on_tf(context, make, rng, when):
+    tf_node = rclpy.create_node('static_tf', context=context, start_parameter_services=False)
+    tf_pub = tf_node.create_publisher(TFMessage, '/tf_static', STATIC_QOS)
+    try:
+        if when == 'before':            # transient-local: the node gets it on joining
+            tf_pub.publish(MOUNT)
+        h = make(FAST + [Parameter('extrinsic.timeout', value=10.0)])
+        h.executor.add_node(tf_node)
+        h.points_pub.publish(cloud(room_scan(0, rng), 20.0))
+        h.spin_until(lambda: h.node.stats['received'] == 1)
+        if when == 'after':             # the first scan waits for it
+            time.sleep(0.2)
+            assert not h.got['pose']
+            tf_pub.publish(MOUNT)
+        h.spin_until(lambda: h.got['pose'])
+        for i in (1, 2, 3):
+            h.feed_pose(cloud(room_scan(i, rng), 20.0 + 0.1 * i))
+        h.spin_until(lambda: latest_tf(h, 'odom', 'base_link') is not None
+                     and latest_tf(h, 'odom', 'base_link')[0] == pytest.approx(20.3))
+        np.testing.assert_allclose(h.node.extrinsic, X, atol=1e-6)
+        stamp, T = latest_tf(h, 'odom', 'base_link')
+        assert_transform_close(T, base_truth(3), 0.01, 0.1)
+        od = h.got['odometry'][-1]
+        assert (od.header.frame_id, od.child_frame_id) == ('odom', 'base_link')
+        np.testing.assert_allclose(messages.pose_to_matrix(od.pose.pose), T, atol=1e-6)
+        np.testing.assert_allclose(messages.pose_to_matrix(h.got['pose'][-1].pose), T,
+                                   atol=1e-6)
+        # the node's own stamps only: TF never goes backwards
+        stamps = [messages.stamp_to_sec(m.transforms[0].header.stamp) for m in h.got['tf']]
+        assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps) == 4
+    finally:
+        tf_node.destroy_node()
+
+
+def test_missing_extrinsic_falls_back_to_identity_once_with_a_warning(make, rng):
+    h = make(FAST + [Parameter('extrinsic.timeout', value=0.3)])
+    t0 = time.monotonic()
+    h.feed_pose(cloud(room_scan(0, rng), 1.0))
+    assert time.monotonic() - t0 >= 0.3
+    t0 = time.monotonic()
+    T = h.feed_pose(cloud(room_scan(1, rng), 1.1))      # no second wait
+    assert time.monotonic() - t0 < 0.3 + 1.0
+    assert h.node._extrinsic_missing == {('base_link', 'lidar')}
+    assert_transform_close(T, invert(sensor_pose(0)) @ sensor_pose(1), 0.01, 0.1)
+
+
+def test_bad_static_transforms_are_refused_with_the_reason(context, make, rng):
+    tf_node = rclpy.create_node('static_tf', context=context, start_parameter_services=False)
+    tf_pub = tf_node.create_publisher(TFMessage, '/tf_static', STATIC_QOS)
+    bad = static_tf(('base_link', 'mast', T_BASE_MAST), ('mast', 'lidar', T_MAST_LIDAR),
+                    ('lidar', 'base_link', np.eye(4)), ('base_link', 'cam', np.eye(4)),
+                    ('base_link', 'gps', np.eye(4)))
+    bad.transforms[3].transform.rotation.w = 2.0
+    bad.transforms[4].transform.translation.x = float('nan')
+    tf_pub.publish(bad)
+    try:
+        h = make(FAST + [Parameter('extrinsic.timeout', value=10.0)])
+        h.executor.add_node(tf_node)
+        h.feed_pose(cloud(room_scan(0, rng), 1.0))
+        reasons = [r for _, _, r in h.node.extrinsics.rejected]
+        assert len(reasons) == 3 and 'loop' in reasons[0] and 'not unit' in reasons[1] \
+            and 'NaN' in reasons[2], reasons
+        np.testing.assert_allclose(h.node.extrinsic, X, atol=1e-6)  # the good ones still count
+    finally:
+        tf_node.destroy_node()
+
+
+@pytest.mark.parametrize('publish,invert_tf', [(True, True), (False, False)])
+def test_invert_tf_and_publish_tf_false(make, rng, publish, invert_tf):
+    h = make(FAST + [Parameter('publish_tf', value=publish),
+                     Parameter('invert_tf', value=invert_tf)])
+    for i in range(3):
+        h.feed_pose(cloud(room_scan(i, rng), 1.0 + 0.1 * i))
+    if not publish:
+        for _ in range(20):
+            h.executor.spin_once(timeout_sec=0.01)
+        assert h.got['tf'] == [] and len(h.got['odometry']) == 3
+        return
+    h.spin_until(lambda: len(h.got['tf']) == 3)
+    assert latest_tf(h, 'odom', 'base_link') is None
+    _, T = latest_tf(h, 'base_link', 'odom')
+    assert_transform_close(invert(T), invert(sensor_pose(0)) @ sensor_pose(2), 0.01, 0.1)
+
+
+def test_twist_on_a_constant_velocity_run(context, make):
+    """The base drives a constant body twist; ~/odometry's twist is it, in base_link."""
+    from rangereg_ros.core.geometry import se3_exp
+    xi = np.array([0.0, 0.0, 0.25, 1.2, 0.1, 0.0])          # (omega, v): yaw rate, forward
+    W_b = [pose(-1.5, -0.5, -0.6, yaw=0.2) @ se3_exp(xi * 0.1 * k) for k in range(6)]
+    tf_node = rclpy.create_node('static_tf', context=context, start_parameter_services=False)
+    tf_pub = tf_node.create_publisher(TFMessage, '/tf_static', STATIC_QOS)
+    tf_pub.publish(MOUNT)
+    try:
+        h = make(FAST + [Parameter('extrinsic.timeout', value=10.0),
+                         Parameter('preset', value='lidar_odometry'),
+                         Parameter('local_map.voxel_size', value=0.3)])
+        h.executor.add_node(tf_node)
+        for k, W in enumerate(W_b):
+            h.feed_pose(cloud(box_scan(W @ X, seed=k), 7.0 + 0.1 * k))
+        h.spin_until(lambda: len(h.got['odometry']) == 6)
+        first, od = h.got['odometry'][0], h.got['odometry'][-1]
+        assert np.allclose(np.diag(np.reshape(first.twist.covariance, (6, 6))), 1e6)
+        tw = od.twist.twist
+        # 1 mm of registration error per 0.1 s scan is 1 cm/s
+        np.testing.assert_allclose([tw.linear.x, tw.linear.y, tw.linear.z], xi[3:], atol=0.03)
+        np.testing.assert_allclose([tw.angular.x, tw.angular.y, tw.angular.z], xi[:3],
+                                   atol=0.01)
+        assert_transform_close(messages.pose_to_matrix(od.pose.pose),
+                               invert(W_b[0]) @ W_b[-1], 0.005, 0.05)
+        for cov in (od.pose.covariance, od.twist.covariance):
+            c = np.reshape(cov, (6, 6))
+            assert np.all(np.diag(c) > 0) and np.allclose(c, c.T)
+            assert np.all(np.linalg.eigvalsh(c) > -1e-12)
+        # twist variance = body-frame pose variance / dt^2 (dominant terms, floor aside)
+        pc = np.reshape(od.pose.covariance, (6, 6))
+        assert np.trace(np.reshape(od.twist.covariance, (6, 6))[:3, :3]) == pytest.approx(
+            np.trace(pc[:3, :3]) / 0.01, rel=0.5)
+    finally:
+        tf_node.destroy_node()
+
+
+def _initialpose(T, frame='map'):
+    msg = PoseWithCovarianceStamped()
+    msg.header.frame_id = frame
+    messages.matrix_to_pose(T, msg.pose.pose)
+    msg.pose.covariance = [0.25 if i in (0, 7) else 0.07 if i == 35 else 0.0
+                           for i in range(36)]
+    return msg
+
+
+def test_initialpose_reseeds_localization_and_map_to_odom_composes(context, make, tmp_path):
+    rng = np.random.default_rng(3)
+    model = tmp_path / 'room.ply'
+    write_ply(model, room(rng, 40000))                  # the prior map, in the map frame
+    tf_node = rclpy.create_node('static_tf', context=context, start_parameter_services=False)
+    tf_node.create_publisher(TFMessage, '/tf_static', STATIC_QOS).publish(MOUNT)
+    try:
+        h = make(FAST + [Parameter('reference', value='model'),
+                         Parameter('model_path', value=str(model)),
+                         Parameter('extrinsic.timeout', value=10.0)])
+        h.executor.add_node(tf_node)
+        maps = []
+        late = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        h.probe.create_subscription(PointCloud2, f'{NS}/scan_aligner/map', maps.append, late)
+        h.spin_until(lambda: maps)                      # subscribed after it was published
+        assert maps[0].header.frame_id == 'map' and maps[0].width == 40000
+        pub = h.probe.create_publisher(PoseWithCovarianceStamped, '/initialpose', 10)
+        h.spin_until(lambda: pub.get_subscription_count() > 0)
+
+        def truth(i):                                   # the base in the map
+            return sensor_pose(i) @ invert(X)
+
+        def check(i, stamp):
+            T = h.feed_pose(cloud(room_scan(i, rng), stamp))
+            assert h.got['pose'][-1].header.frame_id == 'map'
+            assert_transform_close(T, truth(i), 0.01, 0.1)
+            h.spin_until(lambda: (latest_tf(h, 'map', 'odom') or (0,))[0] == stamp
+                         and latest_tf(h, 'odom', 'base_link')[0] == stamp)
+            T_map_odom, T_odom_base = latest_tf(h, 'map', 'odom')[1], \
+                latest_tf(h, 'odom', 'base_link')[1]
+            assert_transform_close(T_map_odom @ T_odom_base, truth(i), 0.01, 0.1)
+            return T_odom_base
+
+        # RViz's 2D Pose Estimate: 0.3 m and 5 degrees off the truth
+        pub.publish(_initialpose(truth(0) @ pose(0.3, -0.2, 0.0, yaw=0.09)))
+        h.spin_until(lambda: h.node._seed is not None)
+        check(0, 1.0)
+        check(1, 1.1)
+        # bad /initialpose: logged with the reason and ignored, the pose is kept
+        nan = _initialpose(truth(5))
+        nan.pose.pose.position.x = float('nan')
+        skew_q = _initialpose(truth(5))
+        skew_q.pose.pose.orientation.w = 3.0
+        for msg in (_initialpose(truth(5), frame='odom'), nan, skew_q):
+            pub.publish(msg)
+        h.spin_until(lambda: len(h.node.initialpose_rejected) == 3)
+        r = h.node.initialpose_rejected
+        assert "'odom' is not map_frame 'map'" in r[0] and 'NaN' in r[1] and 'not unit' in r[2]
+        assert h.node._seed is None
+        T_odom = check(2, 1.2)
+        # kidnapped: the robot is elsewhere; a new /initialpose re-seeds it there
+        pub.publish(_initialpose(truth(12) @ pose(0.2, 0.2, 0.0, yaw=-0.05)))
+        h.spin_until(lambda: h.node._seed is not None)
+        T_odom_jump = check(12, 1.3)
+        # odom -> base did not jump (map -> odom took it); the twist is unknown there
+        assert_transform_close(T_odom_jump, T_odom, 1e-6, 1e-4)
+        assert h.got['odometry'][-1].twist.covariance[0] == pytest.approx(1e6)
+        check(13, 1.4)
+    finally:
+        tf_node.destroy_node()
+
+
+def test_initialpose_is_ignored_in_odometry(make, rng):
+    h = make(FAST)
+    pub = h.probe.create_publisher(PoseWithCovarianceStamped, '/initialpose', 10)
+    h.spin_until(lambda: pub.get_subscription_count() > 0)
+    pub.publish(_initialpose(np.eye(4)))
+    h.spin_until(lambda: h.node.initialpose_rejected)
+    assert 'reference is not model' in h.node.initialpose_rejected[0]
+
+
+def test_local_map_is_published_only_while_subscribed(context, make, rng):
+    tf_node = rclpy.create_node('static_tf', context=context, start_parameter_services=False)
+    tf_node.create_publisher(TFMessage, '/tf_static', STATIC_QOS).publish(MOUNT)
+    try:
+        h = make(FAST + [Parameter('extrinsic.timeout', value=10.0),
+                         Parameter('visualization.local_map_period', value=0.0)])
+        h.executor.add_node(tf_node)
+        h.feed_pose(cloud(room_scan(0, rng), 1.0))
+        got = []
+        sub = h.probe.create_subscription(PointCloud2, f'{NS}/scan_aligner/local_map',
+                                          got.append, 5)
+        h.spin_until(lambda: h.node._local_map_pub.get_subscription_count() == 1)
+        h.feed_pose(cloud(room_scan(1, rng), 1.1))
+        h.spin_until(lambda: got)
+        assert got[-1].header.frame_id == 'odom'
+        pts = messages.cloud_to_points(got[-1]).points
+        # in the base odom frame: X maps the sensor's odom frame onto it
+        np.testing.assert_allclose(pts, transform_points(X, h.node.pipeline.map_points()),
+                                   atol=1e-4)
+        h.probe.destroy_subscription(sub)
+        h.spin_until(lambda: h.node._local_map_pub.get_subscription_count() == 0)
+        n = len(got)
+        h.feed_pose(cloud(room_scan(2, rng), 1.2))
+        assert len(got) == n
+    finally:
+        tf_node.destroy_node()
+
+
+def test_frame_parameters_are_checked(context, make):
+    with pytest.raises(ConfigError, match='base_frame and odom_frame'):
+        ScanAligner(context=context, namespace=NS,
+                    parameter_overrides=[Parameter('base_frame', value='odom')])
+    h = make(FAST)
+    res = h.node.set_parameters([Parameter('odom_frame', value='base_link')])[0]
+    assert not res.successful and 'base_frame and odom_frame' in res.reason

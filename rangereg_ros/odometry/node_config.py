@@ -71,6 +71,25 @@ NODE_SPECS: List[ParamSpec] = [
               range=(1, 100000)),
     ParamSpec('motion.max_points', int, 5000, 'each surface is thinned to at most this '
               'many points (evenly spaced rows) before the analysis', range=(10, 10000000)),
+    # frames and TF (REP 105)
+    ParamSpec('base_frame', str, 'base_link', 'robot frame whose pose is published '
+              '(odom -> base_frame on /tf, ~/odometry child frame); the sensor pose in it '
+              'comes from /tf_static (empty: publish the scan frame itself)'),
+    ParamSpec('map_frame', str, 'map', 'frame of the prior map with reference: model '
+              '(/initialpose must be in it; the node publishes map -> odom)'),
+    ParamSpec('publish_tf', bool, True, 'publish odom -> base_frame (and map -> odom with '
+              'reference: model) on /tf'),
+    ParamSpec('invert_tf', bool, False, 'publish the inverses (base_frame -> odom, odom -> '
+              'map), for trees where another node owns the parent of base_frame'),
+    ParamSpec('extrinsic.timeout', float, 1.0, 'seconds the first scan waits for '
+              'base_frame -> scan frame on /tf_static before identity is used (one warning '
+              'names the pair)', range=(0.0, 3600.0)),
+    ParamSpec('covariance.min_variance', float, 1e-6, 'floor of every published pose '
+              'variance [m^2, rad^2] (the twist floor is this over the scan interval '
+              'squared)', range=(0.0, None)),
+    ParamSpec('visualization.local_map_period', float, 1.0, 'minimum seconds between '
+              '~/local_map messages (built only while subscribed; 0: every scan)',
+              range=(0.0, 3600.0)),
 ]
 
 #: Node parameters fixed at start-up (the subscriptions depend on them).

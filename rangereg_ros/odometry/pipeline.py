@@ -182,6 +182,27 @@ class ScanPipeline:
         self._map_changes, self._target_size = 0, 0
         self.map.clear()
 
+    def reseed(self, T_ref_sensor: Transform) -> None:
+        """
+        Continue tracking from the pose ``T_ref_sensor`` (e.g. a localiser's ``/initialpose``).
+
+        With ``reference: model`` the next scan is registered starting from this pose, the
+        motion prior restarting at rest; with another reference the map and the trajectory
+        are dropped as by :meth:`reset` and the next scan starts a new one at this pose.
+        Raises ValueError (state unchanged) unless ``T_ref_sensor`` is a finite 4x4.
+        """
+        T = np.asarray(T_ref_sensor, dtype=np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise ValueError('reseed needs a finite 4x4 pose')
+        if self.planar:
+            T = project_planar(T)
+        if self.config.reference != 'model':
+            self.reset()
+        self.T_initial = T.copy()
+        if self.pose is not None:
+            self.pose = T.copy()
+        self.delta, self.delta_dt = np.eye(4), 0.0
+
     @property
     def initialized(self) -> bool:
         return self.pose is not None

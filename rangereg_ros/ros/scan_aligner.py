@@ -1,5 +1,5 @@
 """
-The ``scan_aligner`` node: range scans in, sensor pose, odometry and residuals out.
+The ``scan_aligner`` node: range scans in; base pose, TF, odometry and residuals out.
 
 A thin rclpy layer over :class:`rangereg_ros.odometry.ScanPipeline` (the same code path
 as ``rangereg odometry``). Interface (relative names, remappable):
@@ -7,12 +7,25 @@ as ``rangereg odometry``). Interface (relative names, remappable):
 - in: ``points`` (sensor_msgs/PointCloud2) or, with ``input: laser_scan``, ``scan``
   (sensor_msgs/LaserScan); sensor-data QoS (``qos.reliability: reliable`` for reliable);
   optional ``initial_guess.topic`` (nav_msgs/Odometry, e.g. wheel odometry);
-- out: ``~/pose`` (PoseStamped), ``~/odometry`` (Odometry with the core covariance),
-  ``~/path`` (Path, bounded), ``~/residual`` (Float64 inlier RMSE [m]), ``~/residuals``
-  (PointCloud2 x, y, z, residual, weight), ``/diagnostics``; with ``crosscheck.kiss_icp``
-  also ``~/crosscheck/pose`` and ``~/crosscheck/deviation``; after ``~/analyze_motion``
-  ``~/motion_field`` and ``~/motion_markers``;
+  ``/tf_static`` (tf2_msgs/TFMessage: the sensor's mounting, ``base_frame -> scan frame``,
+  chains composed); with ``reference: model`` also ``/initialpose``
+  (geometry_msgs/PoseWithCovarianceStamped in ``map_frame``: re-seeds the pose);
+- out: ``/tf`` (``odom -> base_frame``, and ``map -> odom`` with ``reference: model``;
+  ``invert_tf`` publishes the inverses, ``publish_tf: false`` nothing), ``~/pose``
+  (PoseStamped: the base in ``odom_frame``, in ``map_frame`` with ``reference: model``),
+  ``~/odometry`` (Odometry: the base in ``odom_frame``, twist in the base frame, pose and
+  twist covariance from the registration), ``~/path`` (Path, bounded, the ``~/pose`` poses),
+  ``~/residual`` (Float64 inlier RMSE [m]), ``~/residuals`` (PointCloud2 x, y, z, residual,
+  weight), ``~/local_map`` (PointCloud2, only while subscribed), ``~/map`` (PointCloud2, the
+  prior map with ``reference: model``; reliable, transient-local), ``/diagnostics``; with
+  ``crosscheck.kiss_icp`` also ``~/crosscheck/pose`` and ``~/crosscheck/deviation``; after
+  ``~/analyze_motion`` ``~/motion_field`` and ``~/motion_markers``;
 - services: ``~/reset``, ``~/save_map`` and ``~/analyze_motion``, all std_srvs/Trigger.
+
+Frames: scans are registered in their own (sensor) frame; with ``X = T_base_sensor`` from
+``/tf_static`` the base pose is ``X T_odom_sensor X^-1`` (see
+:mod:`rangereg_ros.odometry.frames`). The first scan waits up to ``extrinsic.timeout`` for
+``X``; then identity is used with one warning naming the frame pair.
 
 Real time: the subscription callback only stores the newest message; one worker thread
 aligns it. A scan that arrives while another waits replaces it and is counted as skipped,
@@ -32,10 +45,10 @@ import time
 from typing import Any, Dict, List, Optional, Tuple
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import Point, PoseStamped
+from geometry_msgs.msg import Point, PoseStamped, PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry, Path
 import numpy as np
-from rangereg_ros.core.geometry import pose_from_xyzrpy, se3_log
+from rangereg_ros.core.geometry import invert, pose_from_xyzrpy, transform_points
 from rangereg_ros.core.io import load_model
 from rangereg_ros.core.nonrigid import analyze_motion
 from rangereg_ros.eval.crosscheck import KissIcpCrosscheck
@@ -43,13 +56,16 @@ from rangereg_ros.odometry import guess_from_increment, NODE_DEFAULT_PRESET, Sca
 from rangereg_ros.core.types import ConfigError, RegistrationError
 from rangereg_ros import messages
 from rangereg_ros.odometry import diagnostics
+from rangereg_ros.odometry.frames import (BaseTracker, check_frames, frame_name, FrameError,
+                                          registration_covariance, rigid_transform)
 from rangereg_ros.odometry.node_config import Configs, NODE_SPECS, ParameterSchema, READ_ONLY
 from rangereg_ros.ros.parameters import current_values, declare_all, declare_preset
+from rangereg_ros.ros.tf_io import make_extrinsics, MISSING_TF2_MSGS, TfBroadcaster
 from rcl_interfaces.msg import SetParametersResult
 import rclpy
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import (HistoryPolicy, QoSProfile, qos_profile_sensor_data,
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, qos_profile_sensor_data,
                        ReliabilityPolicy)
 from rclpy.task import Future
 from sensor_msgs.msg import LaserScan, PointCloud2
@@ -59,6 +75,10 @@ from threadpoolctl import threadpool_limits
 from visualization_msgs.msg import Marker, MarkerArray
 
 NODE_NAME = 'scan_aligner'
+#: ~/map: late subscribers get the prior map (published once per model).
+LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 class ScanAligner(Node):
@@ -83,6 +103,7 @@ class ScanAligner(Node):
             self.get_logger().warning(f'preset {preset}: key {key} is not a parameter; ignored')
         values = declare_all(self, self.schema, READ_ONLY)
         self.configs: Configs = self.schema.build(values)   # ConfigError stops start-up
+        _check_frames(self.configs)
         self.pipeline = ScanPipeline(self.configs.registration, self.configs.pipeline)
         self._crosscheck: Optional[KissIcpCrosscheck] = None
         self._crosscheck_T = None
@@ -126,6 +147,27 @@ class ScanAligner(Node):
         self._field_pub = self.create_publisher(PointCloud2, '~/motion_field', 1)
         self._marker_pub = self.create_publisher(MarkerArray, '~/motion_markers', 1)
         self.create_service(Trigger, '~/analyze_motion', self._on_analyze_motion)
+        # frames and TF
+        self._tracker = BaseTracker(self.configs.pipeline.reference == 'model',
+                                    n['covariance.min_variance'])
+        self.extrinsics = make_extrinsics(self)
+        self._tf = TfBroadcaster(self)
+        if not self._tf.available:
+            self.get_logger().warning(f'{MISSING_TF2_MSGS}: no /tf output and no extrinsic '
+                                      f'from /tf_static')
+        self.extrinsic: Optional[np.ndarray] = None      # T_base_sensor of the last scan
+        self._extrinsic_deadline: Dict[Tuple[str, str], float] = {}
+        self._extrinsic_missing: set = set()     # pairs published with identity (warned)
+        self._extrinsic_seen: Dict[Tuple[str, str], np.ndarray] = {}
+        self._seed: Optional[np.ndarray] = None  # T_map_base from /initialpose, next scan
+        self.initialpose_rejected: List[str] = []
+        self._T_out_ref = np.eye(4)              # pipeline frame -> published frame
+        self.create_subscription(PoseWithCovarianceStamped, '/initialpose',
+                                 self._on_initialpose, 10)
+        self._map_pub = self.create_publisher(PointCloud2, '~/map', LATCHED_QOS)
+        self._local_map_pub = self.create_publisher(PointCloud2, '~/local_map', 1)
+        self._local_map_last = -float('inf')
+        self._publish_prior_map()
         self._worker = threading.Thread(target=self._work, name='scan_aligner_worker',
                                         daemon=True)
         self._worker.start()
@@ -143,6 +185,7 @@ class ScanAligner(Node):
                 values[p.name] = [] if p.type_ == p.Type.NOT_SET else p.value
         try:
             self._candidate = self.schema.build(values)
+            _check_frames(self._candidate)
             if self._candidate.pipeline.reference == 'model' and (
                     self._candidate.pipeline.model_path != self.configs.pipeline.model_path
                     or self.configs.pipeline.reference != 'model'):
@@ -166,6 +209,12 @@ class ScanAligner(Node):
                 if self.pipeline.reconfigure(cand.registration, cand.pipeline):
                     self._reset_trajectory()
                     self.get_logger().info('reference changed: tracking restarted')
+                    self._tracker = BaseTracker(cand.pipeline.reference == 'model',
+                                                cand.node['covariance.min_variance'])
+                    self._publish_prior_map()
+            self._tracker.min_variance = float(cand.node['covariance.min_variance'])
+            if cand.node['map_frame'] != old.node['map_frame']:
+                self._publish_prior_map()
             if self._path.maxlen != int(cand.node['path.max_length']):
                 self._path = deque(self._path, maxlen=int(cand.node['path.max_length']))
             if not cand.node['crosscheck.kiss_icp']:
@@ -261,7 +310,14 @@ class ScanAligner(Node):
             if not self._warned_frames:
                 self._warned_frames = True
                 self.get_logger().warning(f'{kind} has an empty frame_id; using {frame!r}')
+        X = self._extrinsic_for(frame)
+        if self._stop:
+            return
         with self._lock:
+            if self._seed is not None and self.configs.pipeline.reference == 'model':
+                self.pipeline.reseed(self._seed @ X)
+                self._tracker.reseed()
+                self._seed = None
             odom_now = self._odom_at(data.stamp_s) if n['initial_guess.topic'] else None
             guess = None
             if odom_now is not None and self._odom_at_last_scan is not None \
@@ -281,6 +337,11 @@ class ScanAligner(Node):
                 return
             if odom_now is not None:
                 self._odom_at_last_scan = odom_now
+            base = self._tracker.update(
+                res.stamp_s, res.T_odom_sensor, X,
+                registration_covariance(res, self.configs.pipeline.reference))
+            self.extrinsic = X
+            self._T_out_ref = base.T_out_ref
             self.stats['processed'] += 1
             self.last_result = res
             self._last_error = ''
@@ -290,7 +351,7 @@ class ScanAligner(Node):
             cc = None
             if n['crosscheck.kiss_icp']:
                 cc = self._run_crosscheck(res, data.points, data.times)
-        self._publish(msg.header, frame, res, cc, time.perf_counter() - t_start)
+        self._publish(msg.header, frame, res, base, cc, time.perf_counter() - t_start)
 
     def _run_crosscheck(self, res, points, times):
         """Run kiss-icp on the raw decoded scan (it filters ranges and deskews itself)."""
@@ -317,27 +378,40 @@ class ScanAligner(Node):
         return T, dt
 
     # ------------------------------------------------------------------ output
-    def _publish(self, in_header, frame: str, res, cc, elapsed: float) -> None:
+    def _publish(self, in_header, frame: str, res, base, cc, elapsed: float) -> None:
         n = self.configs.node
         odom_frame = n['odom_frame']
+        base_frame = frame_name(n['base_frame']) or frame
+        localization = base.T_map_base is not None
+        pose_frame = n['map_frame'] if localization else odom_frame
+        T_pose = base.T_map_base if localization else base.T_odom_base
+        stamp = in_header.stamp
+        if n['publish_tf']:
+            if n['invert_tf']:
+                tfs = [(base_frame, odom_frame, invert(base.T_odom_base))]
+                if localization:
+                    tfs.append((odom_frame, n['map_frame'], invert(base.T_map_odom)))
+            else:
+                tfs = [(odom_frame, base_frame, base.T_odom_base)]
+                if localization:
+                    tfs.append((n['map_frame'], odom_frame, base.T_map_odom))
+            self._tf.send(stamp, tfs)
         ps = PoseStamped()
-        ps.header.stamp = in_header.stamp
-        ps.header.frame_id = odom_frame
-        messages.matrix_to_pose(res.T_odom_sensor, ps.pose)
+        ps.header.stamp = stamp
+        ps.header.frame_id = pose_frame
+        messages.matrix_to_pose(T_pose, ps.pose)
         self._pose_pub.publish(ps)
         od = Odometry()
-        od.header = ps.header
-        od.child_frame_id = frame
-        od.pose.pose = ps.pose
-        reg = res.registration
-        if reg is not None:
-            od.pose.covariance = messages.covariance_to_ros(reg.covariance)
-        if self.pipeline.delta_dt > 0 and not res.first:
-            xi = se3_log(self.pipeline.delta) / self.pipeline.delta_dt
-            (od.twist.twist.angular.x, od.twist.twist.angular.y,
-             od.twist.twist.angular.z) = (float(v) for v in xi[:3])
-            (od.twist.twist.linear.x, od.twist.twist.linear.y,
-             od.twist.twist.linear.z) = (float(v) for v in xi[3:])
+        od.header.stamp = stamp
+        od.header.frame_id = odom_frame
+        od.child_frame_id = base_frame
+        messages.matrix_to_pose(base.T_odom_base, od.pose.pose)
+        od.pose.covariance = [float(v) for v in base.pose_covariance.reshape(-1)]
+        od.twist.covariance = [float(v) for v in base.twist_covariance.reshape(-1)]
+        if base.twist is not None:
+            tw = od.twist.twist
+            tw.linear.x, tw.linear.y, tw.linear.z = (float(v) for v in base.twist[:3])
+            tw.angular.x, tw.angular.y, tw.angular.z = (float(v) for v in base.twist[3:])
         self._odom_pub.publish(od)
         with self._lock:
             self._path.append(ps)
@@ -352,19 +426,109 @@ class ScanAligner(Node):
         self._rmse_pub.publish(Float64(data=float(res.rmse)))
         if self._res_pub.get_subscription_count() > 0:
             rc = res.residual_cloud()
-            hdr = type(in_header)()
-            hdr.stamp = in_header.stamp
-            hdr.frame_id = odom_frame
             self._res_pub.publish(messages.points_to_cloud(
-                rc[:, :3], hdr, residual=rc[:, 3], weight=rc[:, 4]))
+                transform_points(base.T_out_ref, rc[:, :3]), self._header(stamp, pose_frame),
+                residual=rc[:, 3], weight=rc[:, 4]))
+        self._publish_local_map(stamp, odom_frame, base)
         if cc is not None:
             cps = PoseStamped()
             cps.header = ps.header
-            messages.matrix_to_pose(cc[0], cps.pose)
+            X = self.extrinsic
+            T_cc = cc[0] @ invert(X) if localization else X @ cc[0] @ invert(X)
+            messages.matrix_to_pose(T_cc, cps.pose)
             self._cc_pose_pub.publish(cps)
             self._cc_dev_pub.publish(Float64(data=float(cc[1])))
         self._last_elapsed = elapsed
         self._publish_diagnostics(res)
+
+    @staticmethod
+    def _header(stamp, frame_id: str):
+        hdr = PoseStamped().header
+        hdr.stamp = stamp
+        hdr.frame_id = frame_id
+        return hdr
+
+    def _publish_local_map(self, stamp, odom_frame: str, base) -> None:
+        """~/local_map in odometry mode, only while subscribed, at most once a period."""
+        if base.T_map_base is not None or self._local_map_pub.get_subscription_count() == 0:
+            return
+        now = time.monotonic()
+        if now - self._local_map_last < self.configs.node['visualization.local_map_period']:
+            return
+        self._local_map_last = now
+        with self._lock:
+            pts = self.pipeline.map_points()
+        self._local_map_pub.publish(messages.points_to_cloud(
+            transform_points(base.T_out_ref, pts), self._header(stamp, odom_frame)))
+
+    def _publish_prior_map(self) -> None:
+        """~/map: the prior map (reference: model) in map_frame, once (transient-local)."""
+        if self.configs.pipeline.reference != 'model':
+            return
+        pts = self.pipeline.map_points()
+        self._map_pub.publish(messages.points_to_cloud(
+            pts, self._header(self.get_clock().now().to_msg(), self.configs.node['map_frame'])))
+
+    # ------------------------------------------------------------------ frames
+    def _extrinsic_for(self, sensor_frame: str) -> np.ndarray:
+        """
+        ``T_base_sensor`` from /tf_static; the first scan of a frame pair waits for it.
+
+        After ``extrinsic.timeout`` without it, identity with one warning naming the pair; a
+        transform that arrives later is used from then on (with one more warning).
+        """
+        n = self.configs.node
+        base, sensor = frame_name(n['base_frame']), frame_name(sensor_frame)
+        if not base or base == sensor:
+            return np.eye(4)
+        pair = (base, sensor)
+        T = self.extrinsics.lookup(base, sensor)
+        if T is None and pair not in self._extrinsic_missing:
+            wait = n['extrinsic.timeout'] if self.extrinsics.available else 0.0
+            deadline = self._extrinsic_deadline.setdefault(pair, time.monotonic() + wait)
+            T = self.extrinsics.wait(base, sensor, deadline, lambda: self._stop)
+            if T is None and not self._stop:
+                self._extrinsic_missing.add(pair)
+                self.get_logger().warning(
+                    f'no transform {base} -> {sensor} within extrinsic.timeout '
+                    f'({n["extrinsic.timeout"]} s): {self.extrinsics.explain(base, sensor)}; '
+                    f'using identity (the {sensor} pose is published as {base})')
+        if T is None:
+            return np.eye(4)
+        if pair in self._extrinsic_missing:
+            self._extrinsic_missing.discard(pair)
+            self.get_logger().warning(f'transform {base} -> {sensor} arrived after the '
+                                      f'timeout; used from now on (the base pose jumps)')
+        seen = self._extrinsic_seen.get(pair)
+        if seen is None or not np.allclose(seen, T, atol=1e-9):
+            self._extrinsic_seen[pair] = T
+            xyz = ', '.join(f'{v:.4g}' for v in T[:3, 3])
+            self.get_logger().info(f'extrinsic {base} -> {sensor}: translation [{xyz}] m '
+                                   f'({self.extrinsics.backend})')
+        return T
+
+    def _on_initialpose(self, msg: PoseWithCovarianceStamped) -> None:
+        """Re-seed localisation at the given base pose (applied to the next scan)."""
+        n = self.configs.node
+        try:
+            if self.configs.pipeline.reference != 'model':
+                raise FrameError('reference is not model (odometry has no map to localise in)')
+            frame, want = frame_name(msg.header.frame_id), frame_name(n['map_frame'])
+            if frame != want:
+                raise FrameError(f'frame {frame!r} is not map_frame {want!r}')
+            p, q = msg.pose.pose.position, msg.pose.pose.orientation
+            T = rigid_transform((p.x, p.y, p.z), (q.x, q.y, q.z, q.w), 'pose')
+            if not np.isfinite(np.asarray(msg.pose.covariance, dtype=float)).all():
+                raise FrameError('covariance has NaN or inf')
+        except FrameError as err:
+            self.initialpose_rejected.append(str(err))
+            del self.initialpose_rejected[:-20]
+            self.get_logger().warning(f'/initialpose ignored: {err}')
+            return
+        with self._lock:
+            self._seed = T
+        self.get_logger().info(f'/initialpose: re-seeding at x {T[0, 3]:.3f} y {T[1, 3]:.3f} '
+                               f'z {T[2, 3]:.3f} m in {want} from the next scan')
 
     def _publish_diagnostics(self, res, force: bool = False) -> None:
         n = self.configs.node
@@ -392,6 +556,8 @@ class ScanAligner(Node):
     # ------------------------------------------------------------------ services
     def _reset_trajectory(self) -> None:
         self._path.clear()
+        self._tracker.reset()
+        self._seed = None
         self._odom_at_last_scan = None
         self._prev_scan = self._last_scan = None
         self.last_result = None
@@ -427,15 +593,15 @@ class ScanAligner(Node):
                 response.success = False
                 response.message = 'an analysis is already running'
                 return response
-            after = _in_odom(self._last_scan)
+            after = _in_odom(self._last_scan, self._T_out_ref)
             if self.configs.node['motion.reference'] == 'model':
                 if self.configs.pipeline.reference != 'model':
                     response.success = False
                     response.message = 'motion.reference is model but reference is not model'
                     return response
-                before = self.pipeline.map_points()
+                before = transform_points(self._T_out_ref, self.pipeline.map_points())
             else:
-                before = _in_odom(self._prev_scan)
+                before = _in_odom(self._prev_scan, self._T_out_ref)
             if before is None or after is None or len(before) < 10 or len(after) < 10:
                 response.success = False
                 response.message = ('not enough data: ~/analyze_motion needs two aligned '
@@ -474,7 +640,8 @@ class ScanAligner(Node):
         return response
 
     def _publish_motion(self, result, stamp) -> None:
-        frame = self.configs.node['odom_frame']
+        n = self.configs.node
+        frame = n['map_frame'] if self.configs.pipeline.reference == 'model' else n['odom_frame']
         cloud = messages.make_cloud(result.fields(), dtype=np.float32)
         cloud.header.stamp = stamp
         cloud.header.frame_id = frame
@@ -492,12 +659,22 @@ class ScanAligner(Node):
         super().destroy_node()
 
 
-def _in_odom(scan: Optional[Tuple[np.ndarray, np.ndarray]]) -> Optional[np.ndarray]:
-    """Transform a stored (T_odom_sensor, sensor-frame points) scan into the odom frame."""
+def _in_odom(scan: Optional[Tuple[np.ndarray, np.ndarray]],
+             T_out_ref: np.ndarray) -> Optional[np.ndarray]:
+    """Transform a stored (T_odom_sensor, sensor-frame points) scan into the output frame."""
     if scan is None:
         return None
     T_odom_sensor, points = scan
-    return points @ np.ascontiguousarray(T_odom_sensor[:3, :3].T) + T_odom_sensor[:3, 3]
+    return transform_points(T_out_ref @ T_odom_sensor, points)
+
+
+def _check_frames(configs: Configs) -> None:
+    n = configs.node
+    try:
+        check_frames(n['odom_frame'], n['base_frame'], n['map_frame'],
+                     configs.pipeline.reference == 'model')
+    except FrameError as err:
+        raise ConfigError(str(err)) from None
 
 
 def main(args: Optional[List[str]] = None) -> int:
