@@ -6,7 +6,7 @@ import json
 import math
 import time
 
-from conftest import assert_transform_close, DATA_DIR, pose
+from conftest import assert_transform_close, CONFIG_DIR, DATA_DIR, pose
 from conftest import room_scan as box_scan
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped, TransformStamped
@@ -32,6 +32,7 @@ from std_msgs.msg import Float64, Header
 from std_srvs.srv import Trigger
 from tf2_msgs.msg import TFMessage
 from visualization_msgs.msg import MarkerArray
+import yaml
 
 NS = '/test_node'
 OUTDOOR = DATA_DIR / 'koide3_gicp_outdoor_pair'
@@ -831,3 +832,83 @@ def test_frame_parameters_are_checked(context, make):
     h = make(FAST)
     res = h.node.set_parameters([Parameter('odom_frame', value='base_link')])[0]
     assert not res.successful and 'base_frame and odom_frame' in res.reason
+
+
+# --------------------------------------------------------------------------- RViz
+RVIZ_TYPES = {'rviz_default_plugins/PointCloud2': 'sensor_msgs/msg/PointCloud2',
+              'rviz_default_plugins/Path': 'nav_msgs/msg/Path',
+              'rviz_default_plugins/MarkerArray': 'visualization_msgs/msg/MarkerArray',
+              'rviz_default_plugins/SetInitialPose':
+                  'geometry_msgs/msg/PoseWithCovarianceStamped'}
+
+
+def _rviz_topics(tree, out):
+    if isinstance(tree, dict):
+        if isinstance(tree.get('Topic'), dict):
+            out.append((tree['Class'], tree['Topic']))
+        for v in tree.values():
+            _rviz_topics(v, out)
+    elif isinstance(tree, list):
+        for v in tree:
+            _rviz_topics(v, out)
+    return out
+
+
+def test_every_topic_of_the_shipped_rviz_config_is_the_nodes(context):
+    cfg = yaml.safe_load((CONFIG_DIR / 'scan_aligner.rviz').read_text())
+    assert cfg['Visualization Manager']['Global Options']['Fixed Frame'] == 'odom'
+    topics = _rviz_topics(cfg, [])
+    names = {t['Value'] for _, t in topics}
+    assert {'/points', '/scan_aligner/path', '/scan_aligner/local_map',
+            '/scan_aligner/residuals', '/scan_aligner/motion_markers'} <= names
+    node = ScanAligner(context=context, namespace='/', parameter_overrides=FAST)
+    try:
+        pubs = dict(node.get_publisher_names_and_types_by_node('scan_aligner', '/'))
+        subs = dict(node.get_subscriber_names_and_types_by_node('scan_aligner', '/'))
+        for cls, topic in topics:
+            name, want = topic['Value'], RVIZ_TYPES[cls]
+            theirs = subs if name in ('/points', '/initialpose') else pubs
+            assert want in theirs.get(name, []), f'{cls} on {name}: the node has {theirs}'
+            if name == '/points':      # sensor-data QoS, as the node subscribes
+                assert topic['Reliability Policy'] == 'Best Effort'
+            if name == '/scan_aligner/map':
+                assert topic['Durability Policy'] == 'Transient Local'
+    finally:
+        node.destroy_node()
+
+
+def test_the_tf2_buffer_is_used_where_tf2_ros_imports(context, monkeypatch):
+    """tf2_ros is not installable here: a stand-in with its API checks the adapter."""
+    import sys
+    import types
+    from rangereg_ros.ros.tf_io import make_extrinsics
+
+    class TransformException(Exception):
+        pass
+
+    class Buffer:
+        def lookup_transform(self, target, source, when):
+            if (target, source) != ('base_link', 'lidar'):
+                raise TransformException(f'"{target}" and "{source}" are not connected')
+            ts = TransformStamped()
+            fill_transform(X, ts.transform)
+            return ts
+
+    listeners = []
+
+    def listener(buffer, node, static_only=False):
+        listeners.append(static_only)
+
+    fake = types.SimpleNamespace(Buffer=Buffer, TransformListener=listener,
+                                 TransformException=TransformException)
+    monkeypatch.setitem(sys.modules, 'tf2_ros', fake)
+    node = rclpy.create_node('tf2_adapter', context=context, start_parameter_services=False)
+    try:
+        ex = make_extrinsics(node)
+        assert ex.backend == 'tf2_ros.Buffer' and listeners == [True]
+        np.testing.assert_allclose(ex.lookup('base_link', '/lidar'), X, atol=1e-9)
+        assert ex.lookup('base_link', 'cam') is None
+        assert 'not connected' in ex.explain('base_link', 'cam')
+        assert ex.wait('base_link', 'cam', time.monotonic() + 0.1) is None
+    finally:
+        node.destroy_node()
