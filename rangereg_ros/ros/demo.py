@@ -194,7 +194,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     gt_path = write_sequence(bag, seq)
     stamps_gt, poses_gt = seq.ground_truth()
     gt = Trajectory(poses_gt, stamps_gt)
-    params = ['qos.reliability:=reliable', 'qos.depth:=10', 'diagnostics.period:=0.0']
+    # the simulation has no robot: publish the sensor's own pose (no extrinsic to wait for)
+    params = ['qos.reliability:=reliable', 'qos.depth:=10', 'diagnostics.period:=0.0',
+              f'base_frame:={seq.sensor.frame_id}']
     print(f'[2/4] starting {scan_aligner_executable()} and playing the bag into it across DDS '
           f'(rate {args.rate:g})')
     t0 = time.monotonic()
