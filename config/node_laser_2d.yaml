@@ -1,4 +1,6 @@
 # scan_aligner for a 2-D laser scanner (sensor_msgs/LaserScan on `scan`), planar x, y, yaw.
+# The registration and the odometry pipeline (local map, ranges, motion prior) come from the
+# planar_2d preset; wheel odometry as the prior: -p initial_guess.topic:=/odom.
 # Use:  scan_aligner --ros-args --params-file config/node_laser_2d.yaml
 /**:
   ros__parameters:
@@ -7,16 +9,7 @@
     odom_frame: odom
     qos:
       reliability: best_effort
-    reference: local_map
-    min_range: 0.05
-    max_range: 30.0
-    motion_prior: constant_velocity
     deskew: false
-    local_map:
-      voxel_size: 0.1
-      points_per_voxel: 4
-      max_points: 50000
-      max_range: 30.0
     diagnostics:
       warn_rmse: 0.05
       error_rmse: 0.3

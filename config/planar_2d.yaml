@@ -1,4 +1,9 @@
 # 2-D laser scans and ground robots: x, y, yaw only; point-to-line metric (normals in xy).
+# Also the 2-D odometry pipeline (`rangereg odometry` picks it for LaserScan topics and CARMEN
+# logs; config/node_laser_2d.yaml builds on it): scan to a local map of 10 cm voxels, Cauchy
+# weights on a MAD scale and a 0.3 m gate against people walking by and glass, and a second
+# registration from rest whenever the motion prior leads to a fit 1.5x worse than usual (a
+# jittery stamp or a wrong spin would otherwise put the next scans in the wrong basin).
 /**:
   ros__parameters:
     sampling:
@@ -6,13 +11,13 @@
     matching:
       method: closest_point
     weighting:
-      method: huber
-      huber:
+      method: cauchy
+      cauchy:
         scale_estimate: mad
     rejection:
       methods: [max_distance, trimmed]
       max_distance:
-        max_distance: 0.5
+        max_distance: 0.3
       trimmed:
         ratio: 0.9
     metric: point_to_plane
@@ -22,3 +27,13 @@
       k_neighbors: 7
     convergence:
       max_iterations: 50
+    reference: local_map
+    min_range: 0.05
+    max_range: 30.0
+    motion_prior: constant_velocity
+    motion_prior_retry: 1.5
+    local_map:
+      voxel_size: 0.1
+      points_per_voxel: 4
+      max_points: 50000
+      max_range: 30.0

@@ -524,6 +524,19 @@ def test_laser_scan_input_with_the_planar_preset(make):
     assert T[2, 3] == 0.0 and abs(T[2, 0]) < 1e-12
 
 
+def test_laser_scan_input_defaults_to_the_2d_pipeline(make):
+    # no preset given: input laser_scan selects planar_2d, as rangereg odometry does
+    h = make([Parameter('input', value='laser_scan'), Parameter('extrinsic.timeout', value=0.0)])
+    assert h.node.get_parameter('preset').value == 'planar_2d'
+    assert h.node.configs.registration.dof == 'planar'
+    assert h.node.configs.pipeline.motion_prior_retry == 1.5
+    for i in range(4):
+        T = h.feed_pose(laser_scan(i, 2.0 + 0.1 * i))
+    T_gt = invert(sensor_pose(0)) @ sensor_pose(3)
+    T_gt[2, 3] = 0.0
+    assert_transform_close(T, T_gt, 0.02, 0.3)
+
+
 def test_wheel_odometry_guess_replaces_the_motion_prior(make, rng):
     # 0.9 m jumps with no motion prior: the point-to-plane gate (1 m) nearly fails; the
     # wheel odometry increment makes the start exact

@@ -20,11 +20,13 @@ import numpy as np
 from rangereg_ros.bag import bag_topics, is_bag, read_poses
 from rangereg_ros.cli import parse_sets
 from rangereg_ros.cli.evaluate import format_table
+from rangereg_ros.core.geometry import invert
 from rangereg_ros.eval.trajectory import (deviation, evaluate, read_trajectory, Trajectory,
                                           write_trajectory)
-from rangereg_ros.odometry import NODE_DEFAULT_PRESET
+from rangereg_ros.odometry.config import LASER_PRESET, NODE_DEFAULT_PRESET
 from rangereg_ros.odometry.node_config import node_configs
-from rangereg_ros.odometry.offline import open_input, OdometryRun, run_pipeline
+from rangereg_ros.odometry.offline import (input_kind, MapCollector, open_input, OdometryRun,
+                                           run_pipeline)
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -35,9 +37,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         'KITTI .bin, XYZ), as fast as it goes, and write the trajectory.')
     p.add_argument('input', metavar='INPUT', help='bag (rosbag2 folder or .bag) or scan folder')
     p.add_argument('--topic', help='scan topic in the bag (default: the only scan topic)')
-    p.add_argument('--config', default=NODE_DEFAULT_PRESET, metavar='PRESET_OR_YAML',
+    p.add_argument('--config', default=None, metavar='PRESET_OR_YAML',
                    help='preset name or YAML file, as the node\'s preset parameter '
-                   f'(default: {NODE_DEFAULT_PRESET}, as the node)')
+                   f'(default: {NODE_DEFAULT_PRESET} for point clouds, {LASER_PRESET} for '
+                   '2-D laser scans, as the node)')
     p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                    help='override a parameter by its dotted name (YAML value), repeatable')
     p.add_argument('--out', metavar='FILE', help='trajectory file (default odometry.tum or '
@@ -50,6 +53,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    '(default: the bag\'s /ground_truth topic when present)')
     p.add_argument('--scan-rate', type=float, default=10.0,
                    help='stamps for a scan folder: index / rate [s] (default 10 Hz)')
+    p.add_argument('--no-wheel-odometry', action='store_true',
+                   help='ignore the wheel odometry a CARMEN log carries (by default it '
+                   'predicts each scan, as the node\'s initial_guess.topic does)')
+    p.add_argument('--plot', metavar='FILE.png',
+                   help='top view of the trajectory (and kiss-icp\'s, the ground truth\'s and '
+                   'the wheel odometry\'s when present) over the aligned scans')
     p.add_argument('--limit', type=int, default=0, help='process at most N scans')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     return p
@@ -86,14 +95,22 @@ def sibling(out: Path, tag: str, ext: str) -> Path:
 
 
 def run(args) -> int:
-    configs = node_configs(args.config, parse_sets(args.set))
     if args.limit < 0:
         raise ValueError(f'--limit must be >= 0, got {args.limit}')
-    total, scans = open_input(args.input, args.topic, configs.pipeline.deskew, args.scan_rate,
-                              on_skip=_warn)
+    kind = input_kind(args.input, args.topic)
+    preset = args.config or (LASER_PRESET if kind == 'laser_scan' else NODE_DEFAULT_PRESET)
+    configs = node_configs(preset, parse_sets(args.set))
+    if kind == 'laser_scan' and configs.registration.dof != 'planar':
+        raise ValueError(f'{args.input} holds 2-D laser scans but the configuration {preset!r} '
+                         f'registers in 6 DoF; use --config {LASER_PRESET} (or a preset with '
+                         'dof: planar)')
+    total, scans = open_input(args.input, args.topic, configs.pipeline.deskew != 'false',
+                              args.scan_rate, on_skip=_warn)
     bar = None if args.quiet else progress_bar()
+    collect = MapCollector() if args.plot else None
     result = run_pipeline(scans, configs, args.crosscheck, total=total, progress=bar,
-                          on_skip=_warn, limit=args.limit)
+                          on_skip=_warn, limit=args.limit,
+                          use_odometry=not args.no_wheel_odometry, on_scan=collect)
     if bar is not None:
         bar(result.total_input, total, result, final=True)
     if not result.poses:
@@ -128,6 +145,18 @@ def run(args) -> int:
               f'deviation from ours: mean {dt.mean():.4f} m, max {dt.max():.4f} m, final '
               f'{dt[-1]:.4f} m / {np.degrees(dr[-1]):.3f} deg ({dev_path})')
     gt = _ground_truth(args)
+    if args.plot:
+        tracks = [('ours', poses)]
+        if kiss_path is not None:
+            tracks.append(('kiss-icp', np.array(result.kiss_poses).reshape(-1, 4, 4)))
+        if collect.wheel:
+            wheel = np.array(collect.wheel)
+            tracks.append(('wheel odometry', np.einsum('ij,njk->nik',
+                                                       poses[0] @ invert(wheel[0]), wheel)))
+        if gt is not None:
+            tracks.append(('ground truth', gt.poses))
+        plot_map(args.plot, collect.cloud(), tracks, f'{Path(args.input).name}: {n_ok} scans')
+        print(f'plot {args.plot}')
     if gt is not None:
         est = Trajectory(poses, stamps if args.format == 'tum' or gt.stamps is not None
                          else None)
@@ -136,6 +165,27 @@ def run(args) -> int:
             print(format_table(evaluate(read_trajectory(kiss_path, args.format), gt),
                                'kiss-icp vs ground truth'))
     return 0
+
+
+def plot_map(path: str, cloud: np.ndarray, tracks, title: str) -> None:
+    """Top view (x, y in the odom frame) of the aligned scans and the trajectories."""
+    import matplotlib   # optional and slow to import: only for --plot
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(9, 9))
+    if cloud.shape[0]:
+        ax.scatter(cloud[:, 0], cloud[:, 1], s=0.2, c='0.25', lw=0, alpha=0.5,
+                   rasterized=True, label='aligned scans')
+    for (name, T), color in zip(tracks, ('tab:red', 'tab:blue', 'tab:orange', 'tab:green')):
+        ax.plot(T[:, 0, 3], T[:, 1, 3], '-', color=color, lw=1.0, label=name)
+    ax.set_aspect('equal')
+    ax.set_xlabel('x [m]')
+    ax.set_ylabel('y [m]')
+    ax.set_title(title)
+    ax.legend(loc='best', markerscale=20)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def _ground_truth(args):

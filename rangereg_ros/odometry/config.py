@@ -24,6 +24,9 @@ MOTION_PRIORS = ('constant_velocity', 'none')
 #: Not the core's ``DEFAULT_PRESET`` ('default', used by ``load_config()``/``rangereg align``)
 #: and not ``config/node_default.yaml``, the node's parameter file that selects this preset.
 NODE_DEFAULT_PRESET = 'lidar_odometry'
+#: The registration preset for 2-D laser scans (LaserScan topics, CARMEN logs) when none is
+#: given; it also carries the 2-D pipeline's local map, range and motion-prior settings.
+LASER_PRESET = 'planar_2d'
 
 
 @dataclass(frozen=True)
@@ -73,6 +76,11 @@ class PipelineConfig:
     motion_prior: str = field(default='constant_velocity', metadata={
         'doc': 'initial guess for each scan: constant_velocity (last motion, scaled by the '
                'stamp interval) or none (last pose)', 'choices': MOTION_PRIORS})
+    motion_prior_retry: float = field(default=0.0, metadata={
+        'doc': 'when a scan fails to register from the prediction, or its inlier RMSE exceeds '
+               'this many times the median of the last 20 scans, register it again from the '
+               'last pose (no motion) and keep the better fit; 0 disables',
+        'range': (0.0, 100.0)})
     deskew: bool = field(default=False, metadata={
         'doc': 'undo motion during the sweep with per-point times (constant velocity)'})
     initial_pose: Tuple[float, ...] = field(default=(0.0, 0.0, 0.0, 0.0, 0.0, 0.0), metadata={

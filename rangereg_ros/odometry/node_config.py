@@ -14,12 +14,13 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any, Dict, List, Optional, Sequence
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 from rangereg_ros.core.config import (default_config, DEFAULT_PRESET, flatten, ParamSpec,
-                                      plain_value,
-                                      read_yaml_config, RegistrationConfig, resolve_preset,
-                                      section_specs, split_core_keys, unflatten)
+                                      plain_value, read_yaml_config, RegistrationConfig,
+                                      resolve_preset, section_specs, split_core_keys,
+                                      unflatten)
 from rangereg_ros.core.nonrigid import MotionConfig
 from rangereg_ros.core.registry import check_value
 from rangereg_ros.core.types import ConfigError
@@ -106,6 +107,37 @@ class Configs:
     node: Dict[str, Any]        # node-level values by dotted name
 
 
+def _merged(base: Dict[str, Any], top: Dict[str, Any]) -> Dict[str, Any]:
+    out = dict(base)
+    for k, v in top.items():
+        out[k] = _merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) \
+            else v
+    return out
+
+
+def preset_values(path, _seen: Tuple[str, ...] = ()) -> Dict[str, Any]:
+    """
+    Read a preset or node parameter file, resolving its own ``preset:`` key.
+
+    A node parameter file (``config/node_laser_2d.yaml``) names the registration preset it
+    builds on with ``preset: planar_2d``, as the node's ``preset`` parameter does; the named
+    preset's values are the base and the file's other values override them, so that the
+    offline tools and the node read such a file alike.
+    """
+    values = read_yaml_config(path)
+    base_name = values.pop('preset', None)
+    if base_name is None:
+        return values
+    if not isinstance(base_name, str) or not base_name:
+        raise ConfigError(f'{path}: preset must be a preset name or YAML path, got '
+                          f'{base_name!r}')
+    base_path = resolve_preset(base_name)
+    key = str(Path(base_path).resolve())
+    if key in _seen or key == str(Path(path).resolve()):
+        raise ConfigError(f'{path}: preset {base_name!r} refers back to itself')
+    return _merged(preset_values(base_path, _seen + (key,)), values)
+
+
 class ParameterSchema:
     """
     The node's full parameter set for one preset: specs, defaults and validation.
@@ -124,7 +156,7 @@ class ParameterSchema:
         node_specs = NODE_SPECS if node_specs is None else node_specs
         self.preset = preset or DEFAULT_PRESET
         self.path = resolve_preset(preset)
-        core, rest = split_core_keys(read_yaml_config(self.path))
+        core, rest = split_core_keys(preset_values(self.path))
         reg = default_config().updated(core)
         pkeys = set(pipeline_keys())
         pipe = PipelineConfig().updated({k: v for k, v in rest.items() if k in pkeys})

@@ -17,12 +17,15 @@ from typing import Callable, Iterable, Iterator, List, Optional, Tuple
 import warnings
 
 import numpy as np
-from rangereg_ros.bag import is_bag, read_scans, scan_count
+from rangereg_ros.bag import bag_topics, is_bag, LASERSCAN, read_scans, scan_count, scan_topic
+from rangereg_ros.carmen import is_carmen, monotonic_stamps, pose2d_to_matrix, read_carmen
+from rangereg_ros.core.geometry import transform_points
 from rangereg_ros.core.io import CLOUD_EXTENSIONS, read_cloud
 from rangereg_ros.core.types import FileFormatError, RegistrationError
 from rangereg_ros.eval.crosscheck import KissIcpCrosscheck
 
-from .pipeline import ScanPipeline
+from .motion import guess_from_increment
+from .pipeline import ScanPipeline, ScanResult
 
 SkipCallback = Callable[[str], None]
 
@@ -37,6 +40,7 @@ class InputScan:
     times: Optional[np.ndarray]
     name: str
     error: str = ''          # set (points empty) when the scan could not be read
+    odom: Optional[np.ndarray] = None   # 4x4 T_odom_sensor of the wheel odometry at the scan
 
 
 @dataclass
@@ -109,6 +113,42 @@ def bag_scans(path: Path, topic: Optional[str], with_times: bool,
     return total, gen()
 
 
+def carmen_scans(path: Path, topic: Optional[str] = None,
+                 on_skip: SkipCallback = _warn) -> Tuple[int, Iterator[InputScan]]:
+    """
+    Count and lazily yield the 2-D laser scans of a CARMEN log, with their wheel odometry.
+
+    ``topic`` is the laser message name (default: the front laser).
+
+    Stamps that do not increase in file order are repaired
+    (:func:`rangereg_ros.carmen.monotonic_stamps`) and counted in one warning.
+    """
+    log = read_carmen(path)
+    readings = log.scans(topic)
+    stamps, changed = monotonic_stamps([r.stamp_s for r in readings])
+    if changed:
+        on_skip(f'{path}: {changed} of {len(readings)} scan stamps did not increase in file '
+                'order and were repaired')
+    name = readings[0].message if readings else 'laser'
+
+    def gen():
+        for i, (r, t) in enumerate(zip(readings, stamps)):
+            odom = pose2d_to_matrix(r.laser_pose)[0] if r.laser_pose is not None else None
+            yield InputScan(i, float(t), r.points(), None, f'{name}[{i}]', odom=odom)
+    return len(readings), gen()
+
+
+def input_kind(path, topic: Optional[str] = None) -> str:
+    """``laser_scan`` for 2-D laser input (a LaserScan topic, a CARMEN log), else ``points``."""
+    p = Path(path).expanduser()
+    if is_carmen(p):
+        return 'laser_scan'
+    if is_bag(p):
+        _, msgtype = scan_topic(bag_topics(p), topic, p)
+        return 'laser_scan' if msgtype == LASERSCAN else 'points'
+    return 'points'
+
+
 def open_input(path, topic: Optional[str] = None, with_times: bool = True,
                scan_rate: float = 10.0, on_skip: SkipCallback = _warn
                ) -> Tuple[int, Iterator[InputScan]]:
@@ -120,13 +160,15 @@ def open_input(path, topic: Optional[str] = None, with_times: bool = True,
         p.is_dir() and (any(p.glob('*.db3')) or any(p.glob('*.mcap'))))
     if looks_like_bag:
         return bag_scans(p, topic, with_times, on_skip)
+    if is_carmen(p):
+        return carmen_scans(p, topic, on_skip)
     if p.is_dir():
         if topic:
             raise ValueError(f'a topic applies to bags, but {p} is a folder of scans')
         if not scan_rate > 0:
             raise ValueError(f'the scan rate must be > 0, got {scan_rate}')
         return folder_scans(p, scan_rate)
-    raise FileFormatError(f'{p}: not a bag or a folder of scans')
+    raise FileFormatError(f'{p}: not a bag, a CARMEN log or a folder of scans')
 
 
 # --------------------------------------------------------------------------------------------
@@ -134,17 +176,54 @@ def open_input(path, topic: Optional[str] = None, with_times: bool = True,
 # --------------------------------------------------------------------------------------------
 
 ProgressCallback = Callable[[int, int, OdometryRun], None]
+ScanCallback = Callable[[InputScan, ScanResult], None]
+
+
+class MapCollector:
+    """
+    Keep a thinned copy of every aligned scan in the odom frame (for a top-view plot).
+
+    At most ``max_points`` points in all: each scan keeps ``max_points / expected`` evenly
+    spaced points, the expectation doubling (and the kept points halving) when exceeded.
+    """
+
+    def __init__(self, max_points: int = 200_000, per_scan: int = 400) -> None:
+        self.max_points, self.per_scan = max_points, per_scan
+        self.points: List[np.ndarray] = []
+        self.wheel: List[np.ndarray] = []
+
+    def __call__(self, scan: InputScan, res: ScanResult) -> None:
+        pts = res.points[::max(1, res.points.shape[0] // self.per_scan)]
+        self.points.append(transform_points(res.T_odom_sensor, pts).astype(np.float32))
+        if scan.odom is not None:
+            self.wheel.append(scan.odom)
+        if sum(len(p) for p in self.points) > self.max_points:
+            self.points = [p[::2] for p in self.points]
+            self.per_scan = max(10, self.per_scan // 2)
+
+    def cloud(self) -> np.ndarray:
+        """(N, 3) all kept points."""
+        return np.concatenate(self.points) if self.points else np.zeros((0, 3), np.float32)
 
 
 def run_pipeline(scans: Iterable[InputScan], configs, crosscheck: bool = False,
                  total: int = 0, progress: Optional[ProgressCallback] = None,
                  on_skip: SkipCallback = _warn, limit: int = 0,
-                 kiss_voxel: Optional[float] = None) -> OdometryRun:
-    """Process scans with the node's ScanPipeline (and kiss-icp); returns the trajectories."""
+                 kiss_voxel: Optional[float] = None, use_odometry: bool = True,
+                 on_scan: Optional[ScanCallback] = None) -> OdometryRun:
+    """
+    Process scans with the node's ScanPipeline (and kiss-icp); returns the trajectories.
+
+    With ``use_odometry``, a scan that carries wheel odometry (``InputScan.odom``, e.g. a
+    CARMEN log's laser pose) is predicted from the odometry increment since the last aligned
+    scan instead of the motion prior, as the node does with ``initial_guess.topic``.
+    ``on_scan(scan, result)`` is called for every aligned scan.
+    """
     pipe = ScanPipeline(configs.registration, configs.pipeline)
     p = configs.pipeline
     out = OdometryRun()
     kiss = None
+    last_odom = None
     for scan in scans:
         if limit and out.total_input >= limit:
             break
@@ -156,7 +235,13 @@ def run_pipeline(scans: Iterable[InputScan], configs, crosscheck: bool = False,
         t0 = time.perf_counter()
         res = None
         try:
-            res = pipe.process(scan.points, scan.stamp_s, times=scan.times)
+            guess = None
+            if use_odometry and scan.odom is not None and last_odom is not None \
+                    and pipe.pose is not None:
+                guess = guess_from_increment(pipe.pose, last_odom, scan.odom)
+            res = pipe.process(scan.points, scan.stamp_s, times=scan.times,
+                               guess_T_odom_sensor=guess)
+            last_odom = scan.odom
         except (ValueError, RegistrationError) as err:
             msg = f'{scan.name} at {scan.stamp_s:.3f} s: {err}; skipped'
             out.skipped.append(msg)
@@ -165,6 +250,8 @@ def run_pipeline(scans: Iterable[InputScan], configs, crosscheck: bool = False,
             out.seconds.append(time.perf_counter() - t0)
             out.stamps.append(res.stamp_s)
             out.poses.append(res.T_odom_sensor)
+            if on_scan is not None:
+                on_scan(scan, res)
         # kiss-icp sees every decoded scan, whether or not ours aligned it.
         if crosscheck and scan.points.shape[0] > 0:
             use_t = p.deskew and scan.times is not None

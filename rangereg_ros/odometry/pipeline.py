@@ -20,6 +20,7 @@ No ROS imports here: numpy, scipy and the core only.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 import time
 from typing import Any, Dict, Optional, Tuple
@@ -180,6 +181,8 @@ class ScanPipeline:
         self._last_points: Optional[np.ndarray] = None
         self._target = None
         self._map_changes, self._target_size = 0, 0
+        self._recent_rmse: deque = deque(maxlen=20)
+        self.retries = 0                # scans registered a second time (motion_prior_retry)
         self.map.clear()
 
     def reseed(self, T_ref_sensor: Transform) -> None:
@@ -318,17 +321,8 @@ class ScanPipeline:
         t1 = time.perf_counter()
         result = None
         pose = guess
-        if self.config.reference == 'model':
-            result = self._reg.register(pts, self._model_target, init_T_target_source=guess)
-            pose = result.T_target_source
-        elif self.pose is not None:
-            if self.config.reference == 'previous':
-                init = invert(self.pose) @ guess
-                result = self._reg.register(pts, self._target, init_T_target_source=init)
-                pose = self.pose @ result.T_target_source
-            else:
-                result = self._reg.register(source, self._target, init_T_target_source=guess)
-                pose = result.T_target_source
+        if self.config.reference == 'model' or self.pose is not None:
+            result, pose = self._align_checked(pts, source, guess)
         if self.planar:
             pose = project_planar(pose)
         if not np.isfinite(pose).all():
@@ -352,6 +346,8 @@ class ScanPipeline:
                     self.config.local_map.rebuild_fraction * self._target_size:
                 self._target = self._prepare_map_target(pose[:3, 3])
         t3 = time.perf_counter()
+        if result is not None:
+            self._recent_rmse.append(float(result.rmse))
         self.count += 1
         return ScanResult(
             stamp_s=stamp_s, T_odom_sensor=pose.copy(), registration=result, points=pts,
@@ -360,6 +356,54 @@ class ScanPipeline:
             timing={'preprocess': t1 - t0, 'register': t2 - t1, 'map': t3 - t2,
                     'total': t3 - t0})
 
+    def _align(self, pts: np.ndarray, source: np.ndarray,
+               guess: Transform) -> Tuple[Any, Transform]:
+        """ICP of the scan against the reference from ``guess``; (result, T_odom_sensor)."""
+        if self.config.reference == 'model':
+            result = self._reg.register(pts, self._model_target, init_T_target_source=guess)
+            return result, result.T_target_source
+        if self.config.reference == 'previous':
+            result = self._reg.register(pts, self._target,
+                                        init_T_target_source=invert(self.pose) @ guess)
+            return result, self.pose @ result.T_target_source
+        result = self._reg.register(source, self._target, init_T_target_source=guess)
+        return result, result.T_target_source
+
+    def _align_checked(self, pts: np.ndarray, source: np.ndarray,
+                       guess: Transform) -> Tuple[Any, Transform]:
+        """
+        Align from the prediction; when that fails or fits suspiciously badly, also from rest.
+
+        A motion prior that has gone wrong (a jittery stamp scaling the last motion, a spin
+        the previous scan got wrong) starts ICP in another basin, and a wrong pose then
+        pollutes the map. With ``motion_prior_retry`` = k > 0, a result whose inlier RMSE
+        exceeds k times the median of the recent scans', or a failed registration, is
+        registered again from the last pose (no motion), and the lower-RMSE alignment is kept.
+        """
+        k = self.config.motion_prior_retry
+        try:
+            result, pose = self._align(pts, source, guess)
+        except RegistrationError:
+            if not (k > 0 and self.pose is not None):
+                raise
+            result, pose = None, None
+        if not (k > 0 and self.pose is not None):
+            return result, pose
+        typical = float(np.median(self._recent_rmse)) if self._recent_rmse else np.inf
+        if result is not None and result.rmse <= k * typical:
+            return result, pose
+        try:
+            alt, alt_pose = self._align(pts, source, self.pose)
+        except RegistrationError:
+            if result is None:
+                raise
+            return result, pose
+        self.retries += 1
+        if result is None or alt.rmse < result.rmse:
+            return alt, alt_pose
+        return result, pose
+
+    # ------------------------------------------------------------------ deskew
     def map_points(self) -> np.ndarray:
         """Return the current reference as (M, 3) points in the odom (or model) frame."""
         if self.config.reference == 'local_map':

@@ -15,7 +15,7 @@ import sys
 from typing import Any, Dict, Iterable, List, Tuple
 
 from rangereg_ros.core.config import ParamSpec, plain_value
-from rangereg_ros.odometry.config import NODE_DEFAULT_PRESET
+from rangereg_ros.odometry.config import LASER_PRESET, NODE_DEFAULT_PRESET
 from rangereg_ros.odometry.node_config import ParameterSchema
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.parameter import Parameter
@@ -61,7 +61,7 @@ def descriptor(spec: ParamSpec, read_only: bool = False) -> ParameterDescriptor:
     if spec.choices:
         doc += f' (one of: {", ".join(map(str, spec.choices))})'
     desc = ParameterDescriptor(name=spec.name, type=ros_type(spec).value, description=doc,
-                               read_only=read_only)
+                               read_only=read_only, dynamic_typing=_bool_or_choice(spec))
     if spec.range is not None:
         lo, hi = spec.range
         if spec.type is float:
@@ -73,6 +73,17 @@ def descriptor(spec: ParamSpec, read_only: bool = False) -> ParameterDescriptor:
                 from_value=int(lo) if lo is not None else _INT_MIN,
                 to_value=int(hi) if hi is not None else _INT_MAX, step=0)]
     return desc
+
+
+def _bool_or_choice(spec: ParamSpec) -> bool:
+    """
+    Tell whether a string choice also takes bools (``deskew``: auto, true or false).
+
+    Such a parameter is declared dynamically typed, so that ``-p deskew:=true``, a params file's
+    ``deskew: false`` and ``ros2 param set ... deskew false`` (all bools to rclpy) keep working;
+    the schema turns the bool into 'true' / 'false' and refuses any other type.
+    """
+    return bool(spec.type is str and spec.choices and {'true', 'false'} <= set(spec.choices))
 
 
 def _coerce_int_overrides(node: Any, specs: Iterable[ParamSpec]) -> None:
@@ -92,11 +103,21 @@ def _coerce_int_overrides(node: Any, specs: Iterable[ParamSpec]) -> None:
                                           [float(v) for v in p.value])
 
 
-def declare_preset(node: Any, default: str = NODE_DEFAULT_PRESET) -> str:
-    """Declare the read-only ``preset`` parameter (default: the node's preset); return it."""
+def declare_preset(node: Any, input_spec: ParamSpec) -> str:
+    """
+    Declare the read-only ``input`` and ``preset`` parameters; return the preset in effect.
+
+    ``preset`` defaults by input: :data:`LASER_PRESET` for ``input: laser_scan``, else
+    :data:`NODE_DEFAULT_PRESET`, as ``rangereg odometry`` picks by the input it reads.
+    """
+    node.declare_parameter('input', input_spec.default,
+                           descriptor(input_spec, read_only=True))
+    kind = str(node.get_parameter('input').value)
+    default = LASER_PRESET if kind == 'laser_scan' else NODE_DEFAULT_PRESET
     spec = ParamSpec('preset', str, default,
                      'shipped preset (config/<name>.yaml) or YAML path; explicit parameters '
-                     'override its values')
+                     f'override its values (default: {LASER_PRESET} for input laser_scan, '
+                     f'else {NODE_DEFAULT_PRESET})')
     node.declare_parameter('preset', default, descriptor(spec, read_only=True))
     return str(node.get_parameter('preset').value)
 
@@ -111,6 +132,8 @@ def declare_all(node: Any, schema: ParameterSchema,
         decl.append((s.name, Parameter.Type(ros_type(s)) if _is_empty_list(s) else
                      ros_value(s, s.default), descriptor(s, s.name in ro)))
     for name, value, desc in decl:
+        if node.has_parameter(name):      # declared before the schema (declare_preset)
+            continue
         # an empty list default is declared by type, or rclpy would guess byte_array
         node.declare_parameter(name, value, desc)
     return current_values(node, schema)

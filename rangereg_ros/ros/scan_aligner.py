@@ -52,7 +52,7 @@ from rangereg_ros.core.geometry import invert, pose_from_xyzrpy, transform_point
 from rangereg_ros.core.io import load_model
 from rangereg_ros.core.nonrigid import analyze_motion
 from rangereg_ros.eval.crosscheck import KissIcpCrosscheck
-from rangereg_ros.odometry import guess_from_increment, NODE_DEFAULT_PRESET, ScanPipeline
+from rangereg_ros.odometry import guess_from_increment, ScanPipeline
 from rangereg_ros.core.types import ConfigError, RegistrationError
 from rangereg_ros import messages
 from rangereg_ros.odometry import diagnostics
@@ -97,7 +97,7 @@ class ScanAligner(Node):
         self.last_result = None
         self._warned_frames = False
         # -------------------------------------------------------------- parameters
-        preset = declare_preset(self, NODE_DEFAULT_PRESET)
+        preset = declare_preset(self, next(s for s in NODE_SPECS if s.name == 'input'))
         self.schema = ParameterSchema(preset, NODE_SPECS)
         for key in self.schema.unknown_preset_keys:
             self.get_logger().warning(f'preset {preset}: key {key} is not a parameter; ignored')

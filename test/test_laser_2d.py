@@ -1,0 +1,132 @@
+"""2-D laser odometry: CARMEN logs (real Radish data), the planar pipeline, its defaults."""
+
+from __future__ import annotations
+
+import bz2
+
+from conftest import DATA_DIR
+import numpy as np
+import pytest
+from rangereg_ros.carmen import monotonic_stamps, pose2d_to_matrix, read_carmen
+from rangereg_ros.cli.main import main
+from rangereg_ros.core.geometry import invert
+from rangereg_ros.core.types import FileFormatError
+from rangereg_ros.eval.trajectory import read_tum
+from rangereg_ros.odometry.node_config import node_configs
+from rangereg_ros.odometry.offline import input_kind
+from rangereg_ros.odometry.pipeline import ScanPipeline
+from rangereg_ros.sim.simulate import make_sequence
+
+RADISH = DATA_DIR / 'radish_2d_laser'
+
+LOG = """# CARMEN Logfile
+PARAM robot_front_laser_max 80.0 nohost 0
+ODOM 0.0 0.0 0.0 0.0 0.0 0.0 10.0 nohost 0.0
+FLASER 5 1.0 2.0 81.91 nan 3.0 0.1 0.2 0.3 0.1 0.2 0.3 10.5 nohost 0.5
+FLASER 5 1.0 2.0 truncated
+ROBOTLASER1 0 -1.5 3.0 0.75 20.0 0.01 0 5 1.0 25.0 1.0 1.0 1.0 0 0.5 0.6 0.7 0.4 0.5 0.6 \
+0 0 0 0 0 11.0 nohost 1.0
+ODOM 0.1 0.0 0.0 0.0 0.0 0.0 11.5 nohost 1.5
+"""
+
+
+def test_reader_parses_flaser_robotlaser_odom_and_skips_bad_lines(tmp_path):
+    path = tmp_path / 'tiny.clf'
+    path.write_text(LOG)
+    log = read_carmen(path)
+    assert log.skipped == 1
+    (f,) = log.lasers['FLASER']
+    assert f.stamp_s == 10.5 and f.angle_min == -np.pi / 2
+    assert f.angle_increment == pytest.approx(np.pi / 4)     # 5 beams: both ends are beams
+    assert np.isinf(f.ranges[2]) and np.isinf(f.ranges[3])   # max reading and NaN: no return
+    np.testing.assert_allclose(f.laser_pose, [0.1, 0.2, 0.3])
+    assert f.points().shape == (3, 2)
+    np.testing.assert_allclose(f.points()[0], [0.0, -1.0], atol=1e-12)   # first beam: right
+    (r,) = log.lasers['ROBOTLASER1']
+    assert (r.angle_min, r.angle_increment, r.max_range) == (-1.5, 0.75, 20.0)
+    assert np.isinf(r.ranges[1])                             # beyond its maximum_range
+    np.testing.assert_allclose(r.laser_pose, [0.5, 0.6, 0.7])
+    np.testing.assert_allclose(log.odom_stamps, [10.0, 11.5])
+    assert log.scans()[0] is f                                # the front laser by default
+    with pytest.raises(FileFormatError, match='no RLASER messages'):
+        log.scans('RLASER')
+
+
+def test_reader_refuses_a_log_without_lasers(tmp_path):
+    path = tmp_path / 'odom_only.log'
+    path.write_text('ODOM 0 0 0 0 0 0 1.0 nohost 0\n')
+    with pytest.raises(FileFormatError, match='no laser scans'):
+        read_carmen(path)
+
+
+def test_monotonic_stamps_repairs_jitter_and_isolated_jumps():
+    t = np.array([0.0, 0.2, 0.4, 1.3, 0.6, 0.8, 0.799, 1.0])
+    fixed, n = monotonic_stamps(t)
+    assert np.all(np.diff(fixed) > 0)
+    assert n == 2 and fixed[3] == pytest.approx(0.5) and fixed[6] == pytest.approx(0.9)
+
+
+def test_real_logs_read_with_their_beam_counts():
+    log = read_carmen(RADISH / 'fr079.clf.bz2')
+    scans = log.scans()
+    assert len(scans) == 4934 and scans[0].ranges.shape == (360,)
+    assert scans[0].angle_increment == pytest.approx(np.pi / 360)
+    assert log.odom_stamps.shape == (8951,)
+    assert np.all(np.diff([s.stamp_s for s in scans]) > 0)
+
+
+def test_intel_stamps_are_not_monotonic_in_the_file():
+    # the reason carmen_scans repairs stamps: the Intel log's ipc stamps jitter
+    with bz2.open(RADISH / 'intel.clf.bz2', 'rt') as fh:
+        stamps = [float(line.split()[-3]) for line, _ in zip(
+            (ln for ln in fh if ln.startswith('FLASER')), range(400))]
+    assert np.any(np.diff(stamps) <= 0)
+    fixed, n = monotonic_stamps(stamps)
+    assert n > 0 and np.all(np.diff(fixed) > 0)
+
+
+def test_node_parameter_file_applies_its_preset_offline():
+    # node_laser_2d.yaml says `preset: planar_2d`: the offline tool must read it as the node
+    reg = node_configs('node_laser_2d').registration
+    assert reg.dof == 'planar' and reg.metric == 'point_to_plane'
+    assert node_configs('node_laser_2d').pipeline.motion_prior_retry == 1.5
+    assert node_configs('planar_2d').pipeline.local_map.voxel_size == 0.1
+
+
+def test_odometry_on_a_real_carmen_log_picks_the_2d_pipeline(tmp_path, capsys):
+    path = RADISH / 'fr079.clf.bz2'
+    assert input_kind(path) == 'laser_scan'
+    out = tmp_path / 'fr079.tum'
+    plot = tmp_path / 'fr079.png'
+    assert main(['odometry', str(path), '--limit', '250', '--out', str(out), '--quiet',
+                 '--plot', str(plot)]) == 0
+    assert '250 of 250 scans aligned (0 skipped)' in capsys.readouterr().out
+    assert plot.stat().st_size > 10_000
+    est = read_tum(out)
+    assert len(est) == 250 and np.allclose(est.poses[:, 2, 3], 0.0)   # planar
+    # sanity against the log's wheel odometry over 1 s (5 scans): a few cm and degrees
+    wheel = pose2d_to_matrix([s.laser_pose for s in read_carmen(path).scans()[:250]])
+    dP = np.einsum('nij,njk->nik', invert(est.poses[:-5]), est.poses[5:])
+    dW = np.einsum('nij,njk->nik', invert(wheel[:-5]), wheel[5:])
+    E = np.einsum('nij,njk->nik', invert(dW), dP)
+    assert np.median(np.linalg.norm(E[:, :2, 3], axis=1)) < 0.05
+    assert np.median(np.degrees(np.abs(np.arctan2(E[:, 1, 0], E[:, 0, 0])))) < 1.5
+
+
+def test_a_6dof_preset_is_refused_for_laser_scans(capsys):
+    assert main(['odometry', str(RADISH / 'mit-csail.clf.bz2'), '--config', 'lidar_odometry',
+                 '--limit', '5', '--quiet']) == 2
+    err = capsys.readouterr().err
+    assert 'registers in 6 DoF' in err and '--config planar_2d' in err
+
+
+def test_planar_pipeline_tracks_a_simulated_2d_laser():
+    seq = make_sequence('indoor', 'laser2d', frames=120, seed=1)
+    stamps, gt = seq.ground_truth()
+    cfg = node_configs('planar_2d')
+    pipe = ScanPipeline(cfg.registration, cfg.pipeline)
+    est = np.array([pipe.process(s.points[:, :2], s.stamp).T_odom_sensor for s in seq.scans()])
+    err = np.linalg.norm(est[:, :2, 3] - gt[:, :2, 3], axis=1)
+    assert err.max() < 0.05, f'max position error {err.max():.3f} m'
+    yaw = np.arctan2(est[:, 1, 0], est[:, 0, 0]) - np.arctan2(gt[:, 1, 0], gt[:, 0, 0])
+    assert np.degrees(np.abs(np.angle(np.exp(1j * yaw)))).max() < 1.0
