@@ -130,3 +130,21 @@ def test_planar_pipeline_tracks_a_simulated_2d_laser():
     assert err.max() < 0.05, f'max position error {err.max():.3f} m'
     yaw = np.arctan2(est[:, 1, 0], est[:, 0, 0]) - np.arctan2(gt[:, 1, 0], gt[:, 0, 0])
     assert np.degrees(np.abs(np.angle(np.exp(1j * yaw)))).max() < 1.0
+
+
+def test_constant_increment_prior_ignores_stamp_jitter():
+    seq = make_sequence('indoor', 'laser2d', frames=6, seed=2)
+    scans = list(seq.scans())
+    cfg = node_configs('planar_2d', {'motion_prior': 'constant_increment'})
+    pipe = ScanPipeline(cfg.registration, cfg.pipeline)
+    jitter = [0.0, 0.1, 0.101, 0.4, 0.41, 0.9]       # logging delays, not the sensor's rate
+    for s, t in zip(scans[:3], jitter):
+        pipe.process(s.points[:, :2], 100.0 + t)
+    np.testing.assert_allclose(pipe.predict(100.0 + jitter[3]), pipe.pose @ pipe.delta)
+    cv = node_configs('planar_2d', {'motion_prior': 'constant_velocity'})
+    pipe_cv = ScanPipeline(cv.registration, cv.pipeline)
+    for s, t in zip(scans[:3], jitter):
+        pipe_cv.process(s.points[:, :2], 100.0 + t)
+    # the time-scaled prior extrapolates the 1 ms interval 299 times (clipped at 10)
+    step = np.linalg.norm((invert(pipe_cv.pose) @ pipe_cv.predict(100.4))[:2, 3])
+    assert step > 5 * np.linalg.norm(pipe_cv.delta[:2, 3])

@@ -16,7 +16,7 @@ from rangereg_ros.core.config import (ParamSpec, plain_value, replace_section, s
                                       section_specs, unflatten)
 
 REFERENCES = ('previous', 'local_map', 'model')
-MOTION_PRIORS = ('constant_velocity', 'none')
+MOTION_PRIORS = ('constant_velocity', 'constant_increment', 'none')
 
 
 #: The registration preset of the node and of ``rangereg odometry`` when no ``preset`` is
@@ -75,7 +75,9 @@ class PipelineConfig:
                'or identical points [m]', 'range': (0.0, 1000.0)})
     motion_prior: str = field(default='constant_velocity', metadata={
         'doc': 'initial guess for each scan: constant_velocity (last motion, scaled by the '
-               'stamp interval) or none (last pose)', 'choices': MOTION_PRIORS})
+               'stamp interval), constant_increment (last motion once per scan, whatever the '
+               'stamps say: for logs whose stamps jitter) or none (last pose)',
+        'choices': MOTION_PRIORS})
     motion_prior_retry: float = field(default=0.0, metadata={
         'doc': 'when a scan fails to register from the prediction, or its inlier RMSE exceeds '
                'this many times the median of the last 20 scans, register it again from the '

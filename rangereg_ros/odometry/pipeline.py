@@ -264,6 +264,8 @@ class ScanPipeline:
             return self.T_initial.copy()
         if self.config.motion_prior == 'none' or self.delta_dt <= 0.0:
             return self.pose.copy()
+        if self.config.motion_prior == 'constant_increment':
+            return self.pose @ self.delta
         s = (stamp_s - self.last_stamp) / self.delta_dt
         s = float(np.clip(s, 0.0, 10.0))
         return self.pose @ scale_motion(self.delta, s)

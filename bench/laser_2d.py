@@ -1,0 +1,116 @@
+"""2-D laser odometry on the real CARMEN logs of the shared data and on the 2-D simulator.
+
+Real logs (radish_2d_laser: intel, fr079, mit-csail; wheel odometry only, no ground truth):
+``rangereg odometry``'s code path with its defaults for 2-D laser input (the planar_2d preset),
+with the log's wheel odometry as the prior (the default) and without it (constant velocity
+only). Printed per run: scans aligned, milliseconds per scan, and the agreement of the laser
+increments with the wheel increments over 1 s windows (median and 95th percentile, translation
+and rotation). The wheels drift (the Intel log's raw odometry turns about 0.15 degrees per
+scan too far), so agreement is a sanity check against gross matcher failures, not an error:
+look at the written top views (``--plots DIR``) to judge the maps.
+
+Simulator (indoor scene, 2-D laser, 0.25 degree beams over 270 degrees, ground truth): final
+and maximum position error and maximum heading error of the same pipeline.
+
+    python bench/laser_2d.py [--limit 3000] [--plots bench/laser_2d]
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+import sys
+import time
+import warnings
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from common import DATA  # noqa: E402
+from rangereg_ros.cli.odometry import plot_map  # noqa: E402
+from rangereg_ros.core.geometry import invert  # noqa: E402
+from rangereg_ros.odometry.config import LASER_PRESET  # noqa: E402
+from rangereg_ros.odometry.node_config import node_configs  # noqa: E402
+from rangereg_ros.odometry.offline import MapCollector, open_input, run_pipeline  # noqa: E402
+from rangereg_ros.odometry.pipeline import ScanPipeline  # noqa: E402
+from rangereg_ros.sim.simulate import make_sequence  # noqa: E402
+
+LOGS = ('intel', 'fr079', 'mit-csail')
+
+
+def wheel_agreement(poses: np.ndarray, wheel: np.ndarray, stamps: np.ndarray,
+                    window: float = 1.0):
+    """Translation [m] and rotation [deg] of (wheel increment)^-1 (laser increment), 1 s apart."""
+    j = np.searchsorted(stamps, stamps + window)
+    ok = j < stamps.shape[0]
+    i, j = np.flatnonzero(ok), j[ok]
+    dP = np.einsum('nij,njk->nik', invert(poses[i]), poses[j])
+    dW = np.einsum('nij,njk->nik', invert(wheel[i]), wheel[j])
+    E = np.einsum('nij,njk->nik', invert(dW), dP)
+    return (np.linalg.norm(E[:, :2, 3], axis=1),
+            np.degrees(np.abs(np.arctan2(E[:, 1, 0], E[:, 0, 0]))))
+
+
+def real_log(name: str, limit: int, use_wheels: bool, plots: Path = None) -> str:
+    path = DATA / 'radish_2d_laser' / f'{name}.clf.bz2'
+    configs = node_configs(LASER_PRESET)
+    total, scans = open_input(path, on_skip=lambda m: None)
+    collect = MapCollector()
+    t0 = time.perf_counter()
+    run = run_pipeline(scans, configs, limit=limit, use_odometry=use_wheels,
+                       on_skip=lambda m: None, on_scan=collect)
+    wall = time.perf_counter() - t0
+    poses, stamps = np.array(run.poses), np.array(run.stamps)
+    wheel = np.array(collect.wheel)
+    et, er = wheel_agreement(poses, wheel, stamps)
+    tag = 'wheel prior' if use_wheels else 'no wheels'
+    if plots is not None:
+        plots.mkdir(parents=True, exist_ok=True)
+        wheel_odom = np.einsum('ij,njk->nik', poses[0] @ invert(wheel[0]), wheel)
+        out = plots / f'{name}_{"wheel" if use_wheels else "cv"}.png'
+        plot_map(str(out), collect.cloud(), [('laser odometry', poses),
+                                             ('wheel odometry', wheel_odom)],
+                 f'{name}: {len(poses)} scans, planar_2d, {tag}')
+    return (f'{name:10s} {tag:12s} {len(poses):5d}/{run.total_input:<5d} '
+            f'{1000 * wall / max(1, run.total_input):7.1f}   '
+            f'{np.median(et):.3f} / {np.percentile(et, 95):.3f}   '
+            f'{np.median(er):.2f} / {np.percentile(er, 95):.2f}')
+
+
+def simulated(frames: int = 300) -> str:
+    seq = make_sequence('indoor', 'laser2d', frames=frames, seed=0)
+    _, gt = seq.ground_truth()
+    configs = node_configs(LASER_PRESET)
+    pipe = ScanPipeline(configs.registration, configs.pipeline)
+    t0 = time.perf_counter()
+    est = np.array([pipe.process(s.points[:, :2], s.stamp).T_odom_sensor
+                    for s in seq.scans()])
+    ms = 1000 * (time.perf_counter() - t0) / frames
+    err = np.linalg.norm(est[:, :2, 3] - gt[:, :2, 3], axis=1)
+    dyaw = np.arctan2(est[:, 1, 0], est[:, 0, 0]) - np.arctan2(gt[:, 1, 0], gt[:, 0, 0])
+    dyaw = np.degrees(np.abs(np.angle(np.exp(1j * dyaw))))
+    length = float(np.sum(np.linalg.norm(np.diff(gt[:, :2, 3], axis=0), axis=1)))
+    return (f'simulated indoor 2-D laser, {frames} scans over {length:.1f} m: final position '
+            f'error {err[-1]:.3f} m, max {err.max():.3f} m, max heading error {dyaw.max():.2f} '
+            f'deg, {ms:.1f} ms/scan')
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--limit', type=int, default=3000, help='scans per log (0: all)')
+    ap.add_argument('--logs', default=','.join(LOGS))
+    ap.add_argument('--plots', type=Path, default=None, help='folder for top-view PNGs')
+    args = ap.parse_args()
+    warnings.simplefilter('ignore')
+    print('log        prior        aligned     ms/scan  vs wheels over 1 s: trans median / '
+          'p95 [m]  rot median / p95 [deg]')
+    for name in args.logs.split(','):
+        for use_wheels in (True, False):
+            print(real_log(name, args.limit, use_wheels, args.plots), flush=True)
+    print(simulated())
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
