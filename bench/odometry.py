@@ -1,13 +1,19 @@
 """LiDAR odometry benchmark: our presets and kiss-icp over the same sequences, in one run.
 
 Sequences: simulated street and indoor (VLP-16; static scans and scans swept while moving,
-with deskewing on for both methods), and the real outdoor pair koide3_gicp_outdoor_pair of
-the shared data (two scans; the reference T_target_source of
+with deskewing on for both methods), the swept street written in every per-point time
+convention of ``rangereg simulate --time-convention`` (the same points, re-stamped and
+encoded as each driver does, decoded by the node's decoder; ours with ``deskew: auto``, kiss-icp
+given the same decoded times, which it normalises to the sweep itself), and the real outdoor
+pair koide3_gicp_outdoor_pair of the shared data (two scans; the reference T_target_source of
 small_gicp replaces drift). Prints per sequence and method: KITTI drift (% and deg/100 m;
 shorter segments when the run is under 100 m, as the evaluator says), ATE (aligned RMSE),
-milliseconds per scan and our time relative to kiss-icp's, measured in this process.
+milliseconds per scan and our time relative to kiss-icp's, measured in this process. On the
+convention rows each method is compared with the ground truth at its own pose instant: ours
+the sweep's middle (``ScanResult.stamp_s``), kiss-icp's the scan's last point.
 
 Usage: python bench/odometry.py [--frames 120] [--presets lidar_odometry,default]
+       [--conventions all|none|ouster,velodyne,...]
 """
 
 from __future__ import annotations
@@ -23,11 +29,14 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from common import DATA  # noqa: E402
+from rangereg_ros import messages  # noqa: E402
+from rangereg_ros.bag import cloud_message, typestore  # noqa: E402
+from rangereg_ros.cli.simulate import TIME_CONVENTIONS, time_column  # noqa: E402
 from rangereg_ros.core.geometry import transform_error  # noqa: E402
 from rangereg_ros.core.io import read_cloud  # noqa: E402
 from rangereg_ros.odometry.node_config import node_configs  # noqa: E402
 from rangereg_ros.odometry.offline import InputScan, run_pipeline  # noqa: E402
-from rangereg_ros.sim.simulate import make_sequence  # noqa: E402
+from rangereg_ros.sim.simulate import make_sequence, sweep_stamp_offset  # noqa: E402
 from rangereg_ros.eval.trajectory import evaluate, Trajectory  # noqa: E402
 
 SEQUENCES = [('street', False), ('street', True), ('indoor', False), ('indoor', True)]
@@ -48,6 +57,45 @@ def overrides(scene: str, sweep: bool):
     return o
 
 
+def convention_scans(seq, scans, convention: str):
+    """Re-stamp, encode as ``convention`` writes them and decode the swept scans."""
+    ts = typestore('ros2')
+    off = sweep_stamp_offset(seq.sensor, TIME_CONVENTIONS[convention][4])
+    out = []
+    for s in scans:
+        name, values = time_column(s.times - off, s.stamp + off, convention)
+        cols = {'x': s.points[:, 0].astype(np.float32), 'y': s.points[:, 1].astype(np.float32),
+                'z': s.points[:, 2].astype(np.float32), name: values}
+        d = messages.cloud_to_points(cloud_message(ts, s.stamp + off, 'velodyne', cols))
+        out.append(InputScan(s.index, d.stamp_s, d.points, d.times, str(s.index)))
+    return out
+
+
+def convention_rows(frames: int, preset: str, conventions):
+    """Print ours and kiss-icp's rows for the swept street in each time convention."""
+    seq = make_sequence('street', 'vlp16', frames=frames, sweep=True, seed=0)
+    base = list(seq.scans())
+    sim = seq.simulator
+    for conv in conventions:
+        t0 = time.monotonic()
+        scans = convention_scans(seq, base, conv)
+        res = run_one(scans, preset, {'max_range': 100.0}, crosscheck=True)
+        stamps = np.array(res.stamps)
+        ev = evaluate(Trajectory(np.array(res.poses), stamps),
+                      Trajectory(sim.pose_at(stamps), stamps))
+        last = {round(s.stamp_s, 9): s.stamp_s + float(s.times.max()) for s in scans}
+        kst = np.array([last[round(t, 9)] for t in res.kiss_stamps])
+        kev = evaluate(Trajectory(np.array(res.kiss_poses), kst),
+                       Trajectory(sim.pose_at(kst), kst))
+        name = f'swept:{conv}'
+        print(fmt_row(name, preset, ev, res.ms_per_scan, res.kiss_ms_per_scan, len(res.poses)))
+        print(fmt_row(name, 'kiss-icp', kev, res.kiss_ms_per_scan, res.kiss_ms_per_scan,
+                      len(res.kiss_poses)))
+        sys.stdout.flush()
+        yield f'{name}: {ev.drift["note"]}; {TIME_CONVENTIONS[conv]} ' \
+              f'({time.monotonic() - t0:.0f} s)'
+
+
 def run_one(scans, preset: str, ovr, crosscheck: bool):
     configs = node_configs(preset, ovr)
     return run_pipeline(iter(scans), configs, crosscheck=crosscheck, on_skip=lambda m: None)
@@ -57,10 +105,10 @@ def fmt_row(seq, method, ev_or_pair, ms, kiss_ms, n):
     ratio = ms / kiss_ms if kiss_ms and np.isfinite(kiss_ms) else float('nan')
     if isinstance(ev_or_pair, tuple):
         dt, dr = ev_or_pair
-        return (f'{seq:<16} {method:<18} {n:>7} {"pair: %.3f m / %.3f deg" % (dt, dr):>28} '
+        return (f'{seq:<18} {method:<18} {n:>7} {"pair: %.3f m / %.3f deg" % (dt, dr):>28} '
                 f'{"":>10} {ms:>8.1f} {ratio:>6.2f}')
     d = ev_or_pair.drift
-    return (f'{seq:<16} {method:<18} {n:>7} {d["translation_pct"]:>9.3f} % '
+    return (f'{seq:<18} {method:<18} {n:>7} {d["translation_pct"]:>9.3f} % '
             f'{d["rotation_deg_per_100m"]:>8.3f} d/100m {ev_or_pair.ate_aligned["rmse"]:>10.4f} '
             f'{ms:>8.1f} {ratio:>6.2f}')
 
@@ -71,10 +119,18 @@ def main() -> int:
     ap.add_argument('--presets', default='lidar_odometry,default')
     ap.add_argument('--sequences', default='all',
                     help='comma list of street,street_swept,indoor,indoor_swept,outdoor_pair')
+    ap.add_argument('--conventions', default='all',
+                    help='time conventions of the swept street rows: all, none or a comma '
+                    f'list of {",".join(TIME_CONVENTIONS)}')
     args = ap.parse_args()
+    conventions = [] if args.conventions == 'none' else list(TIME_CONVENTIONS) \
+        if args.conventions == 'all' else args.conventions.split(',')
+    unknown = [c for c in conventions if c not in TIME_CONVENTIONS]
+    if unknown:
+        ap.error(f'unknown time convention(s) {", ".join(unknown)}')
     presets = [p for p in args.presets.split(',') if p]
     wanted = None if args.sequences == 'all' else set(args.sequences.split(','))
-    head = (f'{"sequence":<16} {"method":<18} {"aligned":>7} {"drift":>11} {"rot. drift":>15} '
+    head = (f'{"sequence":<18} {"method":<18} {"aligned":>7} {"drift":>11} {"rot. drift":>15} '
             f'{"ATE [m]":>10} {"ms/scan":>8} {"ratio":>6}')
     print(head)
     print('-' * len(head))
@@ -101,6 +157,8 @@ def main() -> int:
         print(fmt_row(name, 'kiss-icp', kev, kiss[1], kiss[1], len(kiss[0])))
         notes.append(f'{name}: {rows[0][1].drift["note"]} ({time.monotonic() - t0:.0f} s)')
         sys.stdout.flush()
+    if conventions:
+        notes += list(convention_rows(args.frames, presets[0], conventions))
     if wanted is None or 'outdoor_pair' in wanted:
         d = DATA / 'koide3_gicp_outdoor_pair'
         target = read_cloud(d / '251370668.pcd').points

@@ -17,7 +17,12 @@
     min_range: 0.5
     max_range: 100.0
     motion_prior: constant_velocity
-    deskew: false
+    # deskew with per-point times when the clouds carry them (t, time, timestamp, stamps,
+    # offset_time; any type, unit and header-stamp convention; deskew_time_field names
+    # another field, deskew_stamp: start|end overrides where the stamp lies)
+    deskew: auto
+    deskew_stamp: auto
+    deskew_time_field: ''
     local_map:
       voxel_size: 1.0
       points_per_voxel: 20

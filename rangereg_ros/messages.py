@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import Any, Dict, Optional, Sequence, Tuple
+import warnings
 
 import numpy as np
 
@@ -25,7 +26,16 @@ from rangereg_ros.core.geometry import matrix_to_quat, quat_to_matrix
 POINTFIELD_DTYPES = {1: 'i1', 2: 'u1', 3: 'i2', 4: 'u2', 5: 'i4', 6: 'u4', 7: 'f4', 8: 'f8'}
 DTYPE_POINTFIELDS = {code: datatype for datatype, code in POINTFIELD_DTYPES.items()}
 FLOAT32 = DTYPE_POINTFIELDS['f4']
-TIME_FIELDS = ('t', 'time', 'timestamp')
+#: Per-point time fields, looked up in this order: Ouster ``t``, Velodyne ``time``,
+#: Hesai / Robosense / Livox ``timestamp``, ``stamps``, Livox ``offset_time``.
+TIME_FIELDS = ('t', 'time', 'timestamp', 'stamps', 'offset_time')
+#: No scan's per-point times span more than this [s] (sweeps last 0.02-0.2 s).
+MAX_SWEEP_S = 1.0
+#: ... nor less than one nanosecond (below it, the values are no sweep in either unit).
+MIN_SWEEP_S = 1.0e-9
+#: Relative times lie within this of the header stamp, absolute ones within this of it after
+#: subtracting the stamp [s], or within one span of the values, whichever is larger.
+STAMP_GAP_S = 0.05
 _U32 = 2 ** 32 - 1
 
 
@@ -39,6 +49,7 @@ class CloudData:
     stamp_s: float
     num_raw: int                       # width * height (or ranges) before the finite filter
     time_field: Optional[str] = None
+    time_info: str = ''                # how the times were read, or why they were not
 
 
 # --------------------------------------------------------------------------- stamps, headers
@@ -188,24 +199,147 @@ def cloud_field_names(msg: Any) -> Tuple[str, ...]:
     return tuple(str(f.name) for f in msg.fields)
 
 
-def _times_to_relative_seconds(t: np.ndarray, stamp_s: float) -> np.ndarray:
-    """
-    Per-point times -> seconds relative to the header stamp.
+@dataclass(frozen=True)
+class TimeDecoding:
+    """Per-point times read in one convention: seconds relative to the header stamp."""
 
-    Integer fields are nanoseconds (Ouster ``t``). Floating-point values are seconds: absolute
-    (Hesai ``timestamp``: the stamp is subtracted) when they lie nearer the stamp than zero
-    and more than a second from zero (no sweep lasts a second), else relative to the stamp
-    (Velodyne ``time``).
+    times: Optional[np.ndarray]    # (N,) seconds after the header stamp; None when unusable
+    field: str = ''
+    dtype: str = ''                # numpy code of the values, e.g. 'u4', 'f8'
+    unit: str = ''                 # 's' or 'ns'
+    origin: str = ''               # 'stamp' (relative), 'absolute', 'first' or 'last' point
+    stamp_at: str = ''             # where the stamp lies in the sweep: start, end or inside
+    problem: str = ''              # why ``times`` is None
+    kind: str = ''                 # the problem's kind: type, finite, equal, unit, origin
+
+    def describe(self) -> str:
+        """One line: the convention, or the problem."""
+        name = f'field {self.field!r} ' if self.field else ''
+        if self.problem:
+            return f'{name}unusable: {self.problem}'
+        origin = {'stamp': 'relative to the header stamp', 'absolute': 'absolute',
+                  'first': 'relative to the first point (deskew_stamp: start)',
+                  'last': 'relative to the last point (deskew_stamp: end)'}[self.origin]
+        span = float(self.times.max() - self.times.min()) if self.times.size else 0.0
+        return (f'{name}{self.dtype} {self.unit} {origin}, the stamp at the sweep\'s '
+                f'{self.stamp_at} ({1e3 * span:.1f} ms sweep)')
+
+
+def find_time_field(names: Sequence[str], wanted: str = '') -> Optional[str]:
+    """Return the time field among ``names``: ``wanted``, else the first of TIME_FIELDS."""
+    if wanted:
+        return wanted if wanted in names else None
+    return next((n for n in TIME_FIELDS if n in names), None)
+
+
+def _gap(x: float, lo: float, hi: float) -> float:
+    return max(lo - x, x - hi, 0.0)
+
+
+def decode_times(values: Any, stamp_s: float, field: str = '', stamp_ns: Optional[int] = None,
+                 stamp: str = 'auto') -> TimeDecoding:
     """
-    if t.dtype.kind in 'iu':
-        return t.astype(np.float64) * 1e-9
-    t = t.astype(np.float64)
-    finite = t[np.isfinite(t)]
-    if finite.size:
-        med = float(np.median(finite))
-        if abs(med) > 1.0 and abs(med - stamp_s) < abs(med):
-            return t - stamp_s
-    return t
+    Read per-point times in any driver's convention as seconds after the header stamp.
+
+    The convention is found from the values, never assumed from the field name:
+
+    - type: float32/float64 or an integer type (uint32, uint64, ...); anything else is a
+      problem;
+    - unit: seconds or nanoseconds, whichever makes the span of the values a sweep
+      (``MIN_SWEEP_S`` to ``MAX_SWEEP_S``; integers are nanoseconds);
+    - origin: relative to the header stamp (Ouster ``t``, Velodyne ``time``: the stamp lies
+      within ``STAMP_GAP_S`` or one span of the values' zero) or absolute (Hesai
+      ``timestamp`` in s, Livox ``timestamp`` in ns: the values lie as near the stamp); the
+      nearer wins, relative on a tie;
+    - ``stamp_at``: the header stamp is the sweep's start (times >= 0), end (times <= 0) or
+      inside it.
+
+    ``stamp`` 'start' or 'end' overrides the origin: the times are taken relative to the
+    first or the last point and the stamp is that point (for drivers that count from the
+    first firing but stamp the last packet, or whose clock is not the stamp's). Integer
+    absolute nanoseconds are subtracted exactly (``stamp_ns``). Non-finite values stay NaN
+    (their points are dropped with them). All-equal values, or values that fit no
+    convention, give ``times=None`` and ``problem`` naming it.
+    """
+    arr = np.asarray(values).reshape(-1)
+    code = arr.dtype.str[1:]
+    out = dict(field=field, dtype=code)
+    if arr.dtype.kind not in 'fiu' or arr.dtype.itemsize > 8:
+        return TimeDecoding(None, problem=f'values of type {arr.dtype} are not times',
+                            kind='type', **out)
+    if arr.size == 0:
+        return TimeDecoding(None, problem='no values', kind='finite', **out)
+    integer = arr.dtype.kind in 'iu'
+    finite = np.ones(arr.shape, bool) if integer else np.isfinite(arr)
+    num_finite = int(finite.sum())
+    if num_finite < 0.5 * arr.size:
+        return TimeDecoding(None, problem=f'only {num_finite} of {arr.size} values are finite',
+                            kind='finite', **out)
+    vals = arr[finite] if num_finite < arr.size else arr
+    lo, hi = vals.min(), vals.max()
+    span_raw = int(hi) - int(lo) if integer else float(hi) - float(lo)
+    if span_raw == 0:
+        return TimeDecoding(None, problem=f'all {arr.size} values are equal ({lo})',
+                            kind='equal', **out)
+    unit = next((u for u, scale in (('s', 1.0), ('ns', 1e-9))
+                 if not (integer and u == 's')
+                 and MIN_SWEEP_S <= span_raw * scale <= MAX_SWEEP_S), None)
+    if unit is None:
+        return TimeDecoding(None, problem=(
+            f'the values span {span_raw:g} ({lo} to {hi}), a sweep neither in seconds nor in '
+            f'nanoseconds ({MIN_SWEEP_S:g} to {MAX_SWEEP_S:g} s)'), kind='unit', **out)
+    per_s = 1.0 if unit == 's' else 1e9          # divided, not times 1e-9: correctly rounded
+    span = span_raw / per_s
+    if stamp_ns is None:
+        stamp_ns = int(round(float(stamp_s) * 1e9))
+
+    def minus(origin_raw) -> np.ndarray:
+        """(values - origin) in seconds, exact for integers (origin in the values' unit)."""
+        if integer:
+            return (arr.astype(np.int64) - np.int64(origin_raw)).astype(np.float64) / per_s
+        return (arr.astype(np.float64) - float(origin_raw)) / per_s
+
+    if stamp in ('start', 'end'):
+        origin = 'first' if stamp == 'start' else 'last'
+        t = minus(lo if stamp == 'start' else hi)
+    else:
+        x_lo, x_hi = float(lo) / per_s, float(hi) / per_s
+        tol = max(span, STAMP_GAP_S)
+        d_rel = _gap(0.0, x_lo, x_hi)
+        d_abs = _gap(float(stamp_s), x_lo, x_hi)
+        if d_rel <= tol and d_rel <= d_abs:
+            origin, t = 'stamp', arr.astype(np.float64) / per_s
+        elif d_abs <= tol:
+            origin = 'absolute'
+            t = minus(stamp_s if unit == 's' else stamp_ns)
+        else:
+            return TimeDecoding(None, unit=unit, problem=(
+                f'the values ({x_lo:.9g} to {x_hi:.9g} s) are neither relative to the header '
+                f'stamp nor near it ({float(stamp_s):.9g} s); set deskew_stamp to start or '
+                f'end to read them relative to the first or the last point'), kind='origin',
+                **out)
+    t_lo, t_hi = float(np.nanmin(t)), float(np.nanmax(t))
+    eps = 0.01 * span
+    stamp_at = 'start' if t_lo >= -eps else ('end' if t_hi <= eps else 'inside')
+    return TimeDecoding(t, unit=unit, origin=origin, stamp_at=stamp_at, **out)
+
+
+_WARNED: set = set()
+
+
+def _warn_once(key: Tuple[str, ...], message: str) -> None:
+    """Warn (``warnings.warn``) the first time only for ``key``, not for every scan."""
+    if key in _WARNED:
+        return
+    _WARNED.add(key)
+    warnings.warn(message + ' (warned once)', RuntimeWarning, stacklevel=3)
+
+
+def _wants_times(with_times: Any) -> bool:
+    """``with_times``: a bool, or a ``deskew`` value ('auto', 'true': yes; 'false': no)."""
+    if isinstance(with_times, str):
+        return with_times.strip().lower() not in ('false', '0', '')
+    return bool(with_times)
 
 
 def _packed_xyz(msg: Any, x: np.ndarray) -> Optional[np.ndarray]:
@@ -228,12 +362,32 @@ def _packed_xyz(msg: Any, x: np.ndarray) -> Optional[np.ndarray]:
     return xyz.astype(np.float64)
 
 
-def cloud_to_points(msg: Any, with_times: bool = True) -> CloudData:
-    """Decode a PointCloud2 to finite (N, 3) float64 points and optional per-point times."""
+def cloud_to_points(msg: Any, with_times: Any = True, time_field: Optional[str] = None
+                    ) -> CloudData:
+    """
+    Decode a PointCloud2 to finite (N, 3) float64 points and optional per-point times.
+
+    ``with_times`` is a bool or a ``deskew`` value ('false': no times). The time field is
+    ``time_field``, else the one the ``deskew`` value names (``deskew_time_field``), else
+    the first of :data:`TIME_FIELDS`; :func:`decode_times` reads it in whatever convention
+    it is. Times that cannot be read (unknown type, all equal, no convention fits, a named
+    field missing) leave ``times`` None with one warning per field and problem, never an
+    error: the scan itself is still good.
+    """
     stamp_s = stamp_to_sec(msg.header.stamp)
     names = ['x', 'y', 'z']
-    table_names = cloud_field_names(msg)
-    tfield = next((n for n in TIME_FIELDS if n in table_names), None) if with_times else None
+    table = _field_table(msg) if _wants_times(with_times) else {}
+    wanted = time_field if time_field is not None else getattr(with_times, 'time_field', '')
+    tfield = find_time_field(tuple(table), wanted or '') if table else None
+    info = ''
+    if table and tfield is None and wanted:
+        info = (f'no time field {wanted!r} (fields: {", ".join(table)}); not deskewed')
+        _warn_once(('missing', wanted), f'PointCloud2 has {info}')
+    if tfield is not None and not table[tfield][1]:
+        datatype = [int(f.datatype) for f in msg.fields if f.name == tfield][0]
+        info = f'field {tfield!r} has unknown datatype {datatype}; not deskewed'
+        _warn_once(('datatype', tfield, str(datatype)), f'per-point times: {info}')
+        tfield = None
     if tfield is not None:
         names.append(tfield)
     cols = cloud_fields(msg, names)
@@ -246,14 +400,22 @@ def cloud_to_points(msg: Any, with_times: bool = True) -> CloudData:
     num_raw = int(pts.shape[0])
     finite = np.isfinite(pts).all(axis=1)
     times = None
-    if tfield is not None:
-        times = _times_to_relative_seconds(cols[tfield], stamp_s)
-        finite &= np.isfinite(times)
-        times = times[finite]
+    if tfield is not None and num_raw:
+        dec = decode_times(cols[tfield][finite], stamp_s, tfield,
+                           stamp_ns=stamp_to_ns(msg.header.stamp))
+        info = dec.describe()
+        if dec.times is None:
+            _warn_once(('times', tfield, dec.kind),
+                       f'per-point times of {info}; such scans are not deskewed')
+        else:
+            times = np.full(num_raw, np.nan)
+            times[finite] = dec.times
+            finite &= np.isfinite(times)
+            times = times[finite]
     if not finite.all():
         pts = pts[finite]
     return CloudData(points=pts, times=times, frame_id=str(msg.header.frame_id),
-                     stamp_s=stamp_s, num_raw=num_raw, time_field=tfield)
+                     stamp_s=stamp_s, num_raw=num_raw, time_field=tfield, time_info=info)
 
 
 def make_cloud(columns: Dict[str, np.ndarray], header: Any = None, cls: Any = None,

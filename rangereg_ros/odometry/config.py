@@ -12,11 +12,41 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Tuple
 
+import numpy as np
+
 from rangereg_ros.core.config import (ParamSpec, plain_value, replace_section, section_dict,
                                       section_specs, unflatten)
 
 REFERENCES = ('previous', 'local_map', 'model')
 MOTION_PRIORS = ('constant_velocity', 'constant_increment', 'none')
+DESKEW_MODES = ('auto', 'true', 'false')
+DESKEW_STAMPS = ('auto', 'start', 'end')
+
+
+class DeskewMode(str):
+    """
+    The ``deskew`` value, 'auto', 'true' or 'false', with the configured time field.
+
+    A string, so it is declared, compared and printed as one; truthy unless 'false', so code
+    written for the former bool (``with_times=config.deskew``) reads "times may be used".
+    ``time_field`` carries ``deskew_time_field`` to the decoders that take this value
+    (:func:`rangereg_ros.messages.cloud_to_points`).
+    """
+
+    time_field: str = ''
+
+    def __bool__(self) -> bool:
+        return str.__ne__(self, 'false')
+
+
+def deskew_text(value: Any) -> Any:
+    """Bools and bool-like strings (YAML, ``--set``, ROS) -> 'true' / 'false'; 'auto' kept."""
+    if isinstance(value, (bool, np.bool_)):
+        return 'true' if value else 'false'
+    if isinstance(value, str):
+        low = value.strip().lower()
+        return {'1': 'true', '0': 'false'}.get(low, low)
+    return value
 
 
 #: The registration preset of the node and of ``rangereg odometry`` when no ``preset`` is
@@ -83,14 +113,26 @@ class PipelineConfig:
                'this many times the median of the last 20 scans, register it again from the '
                'last pose (no motion) and keep the better fit; 0 disables',
         'range': (0.0, 100.0)})
-    deskew: bool = field(default=False, metadata={
-        'doc': 'undo motion during the sweep with per-point times (constant velocity)'})
+    deskew: str = field(default='auto', metadata={
+        'doc': 'undo the motion during each sweep with per-point times under constant '
+               'velocity: auto (when the scans carry times), true (warn when they do not) '
+               'or false; true/false also as bools', 'choices': DESKEW_MODES})
+    deskew_stamp: str = field(default='auto', metadata={
+        'doc': 'per-point times: auto (relative to the header stamp, or absolute, as the '
+               'values tell), start or end (relative to the first or last point, which the '
+               'header stamp is)', 'choices': DESKEW_STAMPS})
+    deskew_time_field: str = field(default='', metadata={
+        'doc': 'PointCloud2 field with the per-point times (empty: the first of t, time, '
+               'timestamp, stamps, offset_time)'})
     initial_pose: Tuple[float, ...] = field(default=(0.0, 0.0, 0.0, 0.0, 0.0, 0.0), metadata={
         'doc': 'pose of the first scan in the odom (or model) frame: x y z [m] roll pitch yaw '
                '[rad]'})
     local_map: LocalMapConfig = field(default_factory=LocalMapConfig)   # nested section
 
     def __post_init__(self) -> None:
+        mode = DeskewMode(deskew_text(self.deskew))
+        mode.time_field = str(self.deskew_time_field)
+        object.__setattr__(self, 'deskew', mode)
         if len(self.initial_pose) != 6:
             raise ValueError(f'initial_pose needs 6 numbers (x y z roll pitch yaw), got '
                              f'{list(self.initial_pose)}')
@@ -109,6 +151,8 @@ class PipelineConfig:
 
     def updated(self, nested: Dict[str, Any]) -> 'PipelineConfig':
         """Return a validated copy with a nested dict (the YAML form) applied."""
+        if isinstance(nested, dict) and 'deskew' in nested:
+            nested = {**nested, 'deskew': deskew_text(nested['deskew'])}
         return replace_section('', self, nested, title='pipeline')
 
     def with_overrides(self, flat: Dict[str, Any]) -> 'PipelineConfig':

@@ -20,12 +20,14 @@ def scale_motion(delta: Transform, s: float) -> Transform:
 def deskew_points(points: np.ndarray, times: np.ndarray, delta: Transform,
                   dt: float) -> np.ndarray:
     """
-    Express points measured at ``stamp + times`` in the sensor frame at ``stamp``.
+    Express points measured at ``t0 + times`` in the sensor frame at the instant ``t0``.
 
     Under constant velocity the sensor moves by ``delta`` (T_previous_current) per ``dt``
-    seconds, so ``T_stamp_tau = exp((tau / dt) xi)`` with ``xi = log(delta)`` (the
-    motion compensation of KISS-ICP, Vizzo et al. 2023, Sec. III-A, with the scan's own
-    stamp as the reference time). The closed form of the SE(3) exponential is evaluated
+    seconds, so ``T_t0_tau = exp((tau / dt) xi)`` with ``xi = log(delta)`` (the motion
+    compensation of KISS-ICP, Vizzo et al. 2023, Sec. III-A). ``t0`` is any instant: the
+    pipeline passes times relative to the sweep's middle (kiss-icp 1.x deskews to the last
+    point, i.e. ``times - times.max()`` here, with ``delta`` the motion over the sweep's
+    span). The closed form of the SE(3) exponential is evaluated
     per point: ``R = I + a K + b K^2``, ``t = s v + b K v + c K^2 v`` with
     ``a = sin(s theta) / theta``, ``b = (1 - cos(s theta)) / theta^2``,
     ``c = (s theta - sin(s theta)) / theta^3``.

@@ -7,7 +7,8 @@ runs the same code path with the same parameters:
 1. range filter (``min_range``/``max_range``) and removal of non-finite points;
 2. rejection of degenerate scans (too few points, collinear or identical points) before any
    state is touched, so a bad scan leaves the pipeline exactly as it was;
-3. optional deskewing with per-point times under a constant-velocity model;
+3. deskewing with per-point times under a constant-velocity model (``deskew``; any driver's
+   time convention, :func:`rangereg_ros.messages.decode_times`);
 4. prediction of the pose: constant-velocity motion prior (KISS-ICP, Vizzo et al., RA-L 2023,
    Sec. III-A), or an external guess (e.g. wheel odometry increments);
 5. ICP with the core :class:`~rangereg_ros.core.icp.Registration` against the reference:
@@ -15,7 +16,25 @@ runs the same code path with the same parameters:
    or a fixed model read from a file;
 6. map update.
 
-No ROS imports here: numpy, scipy and the core only.
+The instant of a pose: ``ScanResult.T_odom_sensor`` is the sensor's pose at
+``ScanResult.stamp_s``, and ``ScanResult.points`` are in the sensor frame at that instant. For
+a scan whose per-point times are used (``deskew``) that instant is the middle of its sweep,
+``header stamp + (first + last point time) / 2`` (``sweep_offset_s`` after the stamp);
+without times it is the header stamp, the only instant known. ``rangereg odometry`` writes
+its trajectory with ``stamp_s``, and published poses should carry it. Not kiss-icp's last
+point, nor the header stamp: the scan is deskewed to and registered at the sweep's middle,
+where an error of the velocity estimate bends it both ways and shifts it not at all, whereas
+at an end of the sweep (the header stamp, for most drivers, was the reference before) it
+shifts the whole scan, and so the pose, which feeds the next velocity estimate: with the stamp
+at the start that loop only just converges, and deskewing made drift worse. Carrying the
+pose from the middle to an end with the estimated velocity would add that error again (by
+half a sweep's worth, measured 2x the ATE for end-stamped clouds); at the middle the published
+pose is the registered one, it is the same instant whatever the driver's convention and
+header stamp (the same points give the same trajectory), it is where the rigid fit of a scan
+that is not deskewed lies, and the first pose (``initial_pose``) is exact. The first two
+scans, aligned before any motion is known, are deskewed and re-mapped once the second gives it.
+
+No ROS imports here: numpy, scipy, the core and the time-field decoder only.
 """
 
 from __future__ import annotations
@@ -24,6 +43,7 @@ from collections import deque
 from dataclasses import dataclass
 import time
 from typing import Any, Dict, Optional, Tuple
+import warnings
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -35,6 +55,7 @@ from rangereg_ros.core.icp import Registration
 from rangereg_ros.core.io import load_model, model_points, write_ply
 from rangereg_ros.core.types import RegistrationError, Transform
 from rangereg_ros.core.voxel import first_per_voxel
+from rangereg_ros.messages import decode_times
 
 from .config import PipelineConfig
 from .local_map import VoxelMap
@@ -45,7 +66,7 @@ from .motion import deskew_points, scale_motion
 class ScanResult:
     """What one processed scan produced."""
 
-    stamp_s: float
+    stamp_s: float                     # the pose's instant: header stamp + sweep_offset_s
     T_odom_sensor: Transform
     registration: Any                  # core RegistrationResult, None for the first scan
     points: np.ndarray                 # (N, 3) filtered (and deskewed) scan, sensor frame
@@ -56,6 +77,8 @@ class ScanResult:
     first: bool = False
     index: int = 0
     source_rows: Optional[np.ndarray] = None   # rows of ``points`` registered (None: all)
+    deskewed: bool = False             # the points were deskewed with per-point times
+    sweep_offset_s: float = 0.0        # stamp_s minus the header stamp (the sweep's middle)
 
     @property
     def rmse(self) -> float:
@@ -97,6 +120,7 @@ class ScanPipeline:
             else default_config()
         self.config = config if config is not None else PipelineConfig()
         self._model = model
+        self._warned: set = set()
         self._build()
         self.reset()
 
@@ -181,6 +205,7 @@ class ScanPipeline:
         self._last_points: Optional[np.ndarray] = None
         self._target = None
         self._map_changes, self._target_size = 0, 0
+        self._first_sweep: Optional[Tuple[np.ndarray, ...]] = None   # see _deskew_first_two
         self._recent_rmse: deque = deque(maxlen=20)
         self.retries = 0                # scans registered a second time (motion_prior_retry)
         self.map.clear()
@@ -280,9 +305,13 @@ class ScanPipeline:
         points : (N, 3) or (N, 2) array
             The scan in the sensor frame [m]; non-finite rows are dropped.
         stamp_s : float
-            Scan time [s]; must increase from scan to scan.
+            The scan's header stamp [s]; must increase from scan to scan. The result's
+            ``stamp_s`` is the pose's instant (the sweep's middle when times are used).
         times : (N,) array, optional
-            Per-point times in seconds relative to ``stamp_s`` (for ``deskew``).
+            Per-point times (for ``deskew``): seconds after ``stamp_s``, as the decoders give
+            them, or any convention :func:`~rangereg_ros.messages.decode_times` reads.
+            Unusable times (all equal, no convention, a span longer than the scan period)
+            leave the scan undeskewed, with one warning per kind of problem.
         guess_T_odom_sensor : (4, 4), optional
             External initial guess replacing the motion prior.
 
@@ -306,10 +335,14 @@ class ScanPipeline:
             guess_T_odom_sensor = np.asarray(guess_T_odom_sensor, dtype=np.float64)
             if guess_T_odom_sensor.shape != (4, 4) or not np.isfinite(guess_T_odom_sensor).all():
                 raise ValueError('guess_T_odom_sensor must be a finite 4x4 matrix')
-        pts, t = self.preprocess(points, times)
+        pts, t = self.preprocess(points, self._sweep_times(points, times, stamp_s))
         dt = stamp_s - self.last_stamp if self.last_stamp is not None else 0.0
-        if self.config.deskew and t is not None and self.delta_dt > 0.0:
-            pts = deskew_points(pts, t, self.delta, self.delta_dt)
+        # deskewed to, registered at and stamped with the sweep's middle (module docstring);
+        # the state (pose, motion) is at the middles, the stamps are the headers'
+        sweep_offset = 0.5 * (float(t.min()) + float(t.max())) if t is not None else 0.0
+        deskewed = t is not None and self.delta_dt > 0.0
+        if deskewed:
+            pts = deskew_points(pts, t - sweep_offset, self.delta, self.delta_dt)
         guess = guess_T_odom_sensor if guess_T_odom_sensor is not None \
             else self.predict(stamp_s)
         if self.planar:
@@ -332,6 +365,13 @@ class ScanPipeline:
         t2 = time.perf_counter()
         # commit: nothing above changed the state
         first = self.pose is None
+        if t is not None and not deskewed and not first and self._first_sweep is not None:
+            pts, source = self._deskew_first_two(pts, t - sweep_offset, source_rows, pose, dt)
+            deskewed = True
+        elif first and t is not None and self.config.reference != 'model':
+            self._first_sweep = (pts, t - sweep_offset, source_rows)
+        else:
+            self._first_sweep = None
         if not first:
             self.delta = invert(self.pose) @ pose
             self.delta_dt = dt
@@ -352,9 +392,11 @@ class ScanPipeline:
             self._recent_rmse.append(float(result.rmse))
         self.count += 1
         return ScanResult(
-            stamp_s=stamp_s, T_odom_sensor=pose.copy(), registration=result, points=pts,
+            stamp_s=stamp_s + sweep_offset, T_odom_sensor=pose.copy(), registration=result,
+            points=pts,
             num_input=int(np.asarray(points).shape[0]), num_valid=int(pts.shape[0]),
             initial_guess=guess, first=first, index=self.count - 1, source_rows=source_rows,
+            deskewed=deskewed, sweep_offset_s=sweep_offset,
             timing={'preprocess': t1 - t0, 'register': t2 - t1, 'map': t3 - t2,
                     'total': t3 - t0})
 
@@ -406,6 +448,60 @@ class ScanPipeline:
         return result, pose
 
     # ------------------------------------------------------------------ deskew
+    def _warn_once(self, key: str, message: str) -> None:
+        if key not in self._warned:
+            self._warned.add(key)
+            warnings.warn(message + ' (warned once)', RuntimeWarning, stacklevel=3)
+
+    def _deskew_first_two(self, pts: np.ndarray, t: np.ndarray, rows: Optional[np.ndarray],
+                          pose: Transform, dt: float) -> Tuple[np.ndarray, np.ndarray]:
+        """
+        Deskew the first two scans once the second gives the first motion, and remap them.
+
+        Neither could be deskewed before (no motion known), and they were aligned to each
+        other as they were, equally bent; left so in the local map they would bend the
+        following, deskewed scans' alignments for as long as they stay in it. Returns the
+        second scan's deskewed points and its registered rows (``rows``).
+        """
+        pts0, t0, rows0 = self._first_sweep
+        self._first_sweep = None
+        delta = invert(self.pose) @ pose
+        if self.config.reference == 'local_map':
+            first = deskew_points(pts0, t0, delta, dt)
+            self.map.clear()
+            self.map.update(transform_points(self.pose, first if rows0 is None else first[rows0]),
+                            self.pose[:3, 3], thinned=rows0 is not None)
+            self._target = None
+        pts = deskew_points(pts, t, delta, dt)
+        return pts, (pts if rows is None else pts[rows])
+
+    def _sweep_times(self, points: Any, times: Optional[np.ndarray], stamp_s: float
+                     ) -> Optional[np.ndarray]:
+        """Per-point seconds after the stamp to deskew with, or None (``deskew``, bad times)."""
+        mode = self.config.deskew
+        if times is None or not mode:
+            if times is None and mode == 'true':
+                self._warn_once('none', 'deskew is true but the scans carry no per-point '
+                                'times; they are aligned without deskewing')
+            return None
+        t = np.asarray(times).reshape(-1)
+        if t.shape[0] != np.shape(points)[0]:
+            return times                       # preprocess() names the mismatch
+        dec = decode_times(t, stamp_s, stamp=self.config.deskew_stamp)
+        problem, kind = dec.problem, dec.kind
+        period = self.delta_dt or (stamp_s - self.last_stamp if self.last_stamp else 0.0)
+        if not problem and period > 0.0:
+            # a sweep lasts about a scan period (less for a partial field of view)
+            span = float(np.nanmax(dec.times) - np.nanmin(dec.times))
+            if not 1e-3 * period <= span <= 1.5 * period + 1e-3:
+                problem, kind = (f'they span {span:.3g} s but the scans come every '
+                                 f'{period:.3g} s'), 'period'
+        if problem:
+            self._warn_once(kind, f'per-point times unusable: {problem}; such scans are '
+                            'aligned without deskewing')
+            return None
+        return dec.times
+
     def map_points(self) -> np.ndarray:
         """Return the current reference as (M, 3) points in the odom (or model) frame."""
         if self.config.reference == 'local_map':

@@ -14,13 +14,15 @@ up to +-0.3 deg and the azimuth grid gets a random phase in every scan, as real 
 ranges get Gaussian noise; returns at grazing incidence and a small random fraction drop out.
 With ``sweep=True`` every azimuth column is fired from the pose at its own time within the
 scan period (the sensor moves during the sweep) and each point carries its time relative to the
-scan stamp; for spinning sensors the stamp is the middle of the sweep (for a 2D scanner its
-first beam, as LaserScan times are), so the ground-truth pose at the stamp is the
-pose a deskewing pipeline that corrects to the scan's mid time reports (kiss-icp does).
+scan stamp. By default a spinning sensor's stamp is the middle of its sweep (a 2D scanner's
+its first beam, as LaserScan times are); ``sweep_stamp`` puts it at the sweep's start, middle
+or end instead (drivers differ), with the sweep itself, and so every point, unchanged. The
+ground truth is the pose at the stamp (:meth:`Simulator.pose_at` gives it at any instant).
 
 Frames follow REP 103: x forward, y left, z up. Ground-truth poses ``T_world_sensor`` are given
-in a *world* frame that coincides with the first scan's sensor frame (the odometry frame), so
-an odometry estimate can be compared with them without alignment.
+in a *world* frame that coincides with the first scan's sensor frame (the odometry frame; for a
+swept spinning sensor its frame at the middle of the first sweep, wherever ``sweep_stamp``
+puts the stamp), so an odometry estimate can be compared with them without alignment.
 """
 
 from __future__ import annotations
@@ -675,23 +677,32 @@ class Simulator:
     """Simulate scans of ``scene`` by ``sensor`` moving along ``trajectory``."""
 
     def __init__(self, scene: Scene, sensor: SensorModel, trajectory: SensorMotion,
-                 rate: float = 10.0, seed: int = 0, t0: float = 0.0) -> None:
+                 rate: float = 10.0, seed: int = 0, t0: float = 0.0,
+                 stamp_offset: float = 0.0) -> None:
         self.scene = scene
         self.sensor = sensor
         self.trajectory = trajectory
         self.rate = float(rate)
         self.t0 = float(t0)
         self.seed = int(seed)
+        # scan k is swept around k / rate as the sensor's default has it; it is stamped
+        # stamp_offset seconds later (see sweep_stamp_offset). The world stays the sensor
+        # frame at 0 (the first spinning sweep's middle, where odometry poses are).
+        self.stamp_offset = float(stamp_offset)
         self.T_site_world = trajectory.pose(0.0)[0]
         self.T_world_site = invert(self.T_site_world)
 
     def stamp(self, index: int) -> float:
-        return self.t0 + index / self.rate
+        return self.t0 + index / self.rate + self.stamp_offset
+
+    def pose_at(self, stamps) -> np.ndarray:
+        """``T_world_sensor`` (K, 4, 4) at any stamps (e.g. another pose instant)."""
+        return self.T_world_site @ self.trajectory.pose(np.asarray(stamps, float) - self.t0)
 
     def ground_truth(self, num_frames: int) -> Tuple[np.ndarray, np.ndarray]:
         """Stamps (K,) and ``T_world_sensor`` (K, 4, 4) of the first ``num_frames`` scans."""
         idx = np.arange(num_frames)
-        t = idx / self.rate
+        t = idx / self.rate + self.stamp_offset
         return self.t0 + t, self.T_world_site @ self.trajectory.pose(t)
 
     def scan(self, index: int, sweep: bool = False) -> SimScan:
@@ -713,12 +724,12 @@ class Simulator:
         # Beam directions in the sensor frame, (n_az, n_beams, 3); x forward, y left, z up.
         d_local = np.stack([np.cos(az)[:, None] * ce, np.sin(az)[:, None] * ce,
                             np.broadcast_to(se, (n_az, elev.size))], axis=-1)
-        t_rel = np.broadcast_to(az_times[:, None], (n_az, elev.size))
+        t_rel = np.broadcast_to(az_times[:, None] - self.stamp_offset, (n_az, elev.size))
         t_scan = index / self.rate
         if sweep:
             T = self.trajectory.pose(t_scan + az_times)           # per column
         else:
-            T = np.broadcast_to(self.trajectory.pose(t_scan), (n_az, 4, 4))
+            T = np.broadcast_to(self.trajectory.pose(t_scan + self.stamp_offset), (n_az, 4, 4))
         d_site = np.einsum('aij,abj->abi', T[:, :3, :3], d_local)
         o_site = np.broadcast_to(T[:, None, :3, 3], d_site.shape)
         rng_, nrm, refl = self.scene.raycast(o_site.reshape(-1, 3), d_site.reshape(-1, 3),
@@ -732,7 +743,7 @@ class Simulator:
         intensity = intensity * (1.0 + 0.05 * rng.standard_normal(r.shape))
         ring = np.broadcast_to(np.arange(elev.size), (n_az, elev.size)).reshape(-1)
         pts = dl[ok] * r[ok, None]
-        T_world_sensor = self.T_world_site @ self.trajectory.pose(t_scan)[0]
+        T_world_sensor = self.T_world_site @ self.trajectory.pose(t_scan + self.stamp_offset)[0]
         out = SimScan(index=index, stamp=self.stamp(index), points=pts,
                       intensity=np.clip(intensity[ok], 0, 255), ring=ring[ok].astype(np.uint16),
                       times=t_rel.reshape(-1)[ok].copy() if sweep else None,
@@ -747,10 +758,11 @@ class Simulator:
 
     def points_in_site(self, scan: SimScan, sweep: bool = False) -> np.ndarray:
         """Scan points mapped into the site frame with the true (per-point) poses."""
+        t_stamp = scan.index / self.rate + self.stamp_offset
         if sweep and scan.times is not None:
-            T = self.trajectory.pose(scan.index / self.rate + scan.times)
+            T = self.trajectory.pose(t_stamp + scan.times)
             return np.einsum('nij,nj->ni', T[:, :3, :3], scan.points) + T[:, :3, 3]
-        T = self.trajectory.pose(scan.index / self.rate)[0]
+        T = self.trajectory.pose(t_stamp)[0]
         return scan.points @ T[:3, :3].T + T[:3, 3]
 
 
@@ -774,25 +786,53 @@ class Sequence:
             yield self.simulator.scan(k, sweep=self.sweep)
 
 
-def make_sequence(scene: str = 'street', sensor: str = 'vlp16', frames: int = 50,
-                  sweep: bool = False, seed: int = 0, rate: float = 10.0, t0: float = 1.0e9
-                  ) -> Sequence:
+SWEEP_STAMPS = ('start', 'mid', 'end')
+
+
+def sweep_stamp_offset(sensor: SensorModel, where: Optional[str]) -> float:
+    """
+    Seconds from a scan's default stamp to the stamp at the sweep's ``where``.
+
+    A spinning sensor's default stamp is its sweep's middle (the sweep is one period), a 2D
+    scanner's its first beam (the sweep covers ``fov_deg`` of the period); ``None`` keeps it.
+    """
+    if where is None:
+        return 0.0
+    if where not in SWEEP_STAMPS:
+        raise ValueError(f'unknown sweep stamp {where!r}; choose one of {list(SWEEP_STAMPS)}')
+    if sensor.fov_deg >= 360.0:
+        lo, hi = -0.5 * sensor.period, 0.5 * sensor.period
+    else:
+        lo, hi = 0.0, sensor.period * sensor.fov_deg / 360.0
+    return {'start': lo, 'mid': 0.5 * (lo + hi), 'end': hi}[where]
+
+
+def make_sequence(scene: str = 'street', sensor='vlp16', frames: int = 50,
+                  sweep: bool = False, seed: int = 0, rate: float = 10.0, t0: float = 1.0e9,
+                  sweep_stamp: Optional[str] = None) -> Sequence:
     """
     Build a simulated sequence (scene and trajectory layout depend on ``seed``).
 
-    ``t0`` is the stamp of the first scan in seconds (default 1e9, i.e. 2001-09-09, so that
-    stamps look like wall-clock times).
+    ``sensor`` is a name of :data:`SENSORS` or a :class:`SensorModel` (e.g. one with fewer
+    beams, for quick tests). ``t0`` is the first scan's default stamp in seconds (default
+    1e9, i.e. 2001-09-09, so that stamps look like wall-clock times). ``sweep_stamp``
+    ('start', 'mid', 'end'; swept sequences only) moves every stamp to that point of its
+    sweep, which itself stays where it was: the same points, stamped as another driver would.
     """
     if scene not in SCENES:
         raise ValueError(f'unknown scene {scene!r}; choose one of {sorted(SCENES)}')
-    if sensor not in SENSORS:
+    if not isinstance(sensor, SensorModel) and sensor not in SENSORS:
         raise ValueError(f'unknown sensor {sensor!r}; choose one of {sorted(SENSORS)}')
     if frames < 1:
         raise ValueError(f'frames must be >= 1, got {frames}')
-    model = SENSORS[sensor]
+    model = sensor if isinstance(sensor, SensorModel) else SENSORS[sensor]
+    if sweep_stamp is not None and not sweep:
+        raise ValueError('sweep_stamp applies to swept sequences (sweep=True) only')
+    offset = sweep_stamp_offset(model, sweep_stamp)
     if scene == 'street':
         length = 8.0 * frames / rate + 60.0
         sc, traj = street(length=max(length, 120.0), seed=seed, planar=model.planar)
     else:
         sc, traj = indoor(seed=seed, planar=model.planar)
-    return Sequence(Simulator(sc, model, traj, rate=rate, seed=seed, t0=t0), frames, sweep)
+    return Sequence(Simulator(sc, model, traj, rate=rate, seed=seed, t0=t0,
+                              stamp_offset=offset), frames, sweep)
