@@ -385,7 +385,10 @@ class ScanAligner(Node):
         localization = base.T_map_base is not None
         pose_frame = n['map_frame'] if localization else odom_frame
         T_pose = base.T_map_base if localization else base.T_odom_base
-        stamp = in_header.stamp
+        # the instant the pose is defined at: the header stamp, or the sweep's middle for a
+        # deskewed scan (ScanPipeline.process), which never goes back past the last one
+        stamp = in_header.stamp if res.stamp_s == messages.stamp_to_sec(in_header.stamp) \
+            else messages.sec_to_stamp(res.stamp_s)
         if n['publish_tf']:
             if n['invert_tf']:
                 tfs = [(base_frame, odom_frame, invert(base.T_odom_base))]
