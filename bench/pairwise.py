@@ -14,15 +14,18 @@ issue's reference figures; ``ours:default`` runs with no options at all.
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 import sys
-import zlib
 import time
+import zlib
 
 import numpy as np
-from rangereg_ros.core.config import load_config
-from rangereg_ros.core.icp import Registration
 
-from common import bunny, bunny_pairs, errors, perturb
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from common import bunny, bunny_pairs, errors, perturb  # noqa: E402
+from rangereg_ros.core.config import load_config  # noqa: E402
+from rangereg_ros.core.icp import Registration  # noqa: E402
 
 VOXEL, GATE = 0.001, 0.005
 
