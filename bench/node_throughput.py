@@ -170,6 +170,8 @@ def main() -> int:
                                            'FASTRTPS_DEFAULT_PROFILES_FILE')})
     cmd = [sys.executable, '-m', 'rangereg_ros.ros.scan_aligner', '--ros-args',
            '--params-file', args.params_file, '-p', 'diagnostics.period:=0.5',
+           # no robot here, so no /tf_static extrinsic: do not wait for one
+           '-p', 'extrinsic.timeout:=0.0',
            '-r', '__ns:=/bench']
     for kv in args.set:
         cmd += ['-p', kv]
