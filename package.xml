@@ -30,6 +30,9 @@
   <exec_depend>python3-matplotlib</exec_depend>
   <!-- kiss-icp (cross-check) and rosbags (bag tools) have no rosdep keys: pip install them
        (requirements.txt pins both). -->
+  <!-- rangereg sweep runs on Dask: dask[distributed] and distributed have no rosdep keys
+       either (an exec_depend on a missing key stops `rosdep install`): pip install them
+       (requirements.txt pins both). -->
 
   <test_depend>ament_flake8</test_depend>
   <test_depend>ament_pep257</test_depend>

@@ -12,11 +12,12 @@ import argparse
 import sys
 from typing import List, Optional
 
-from rangereg_ros.cli import align, CliError, evaluate, motion, odometry, play, simulate
+from rangereg_ros.cli import (align, CliError, evaluate, motion, odometry, play, simulate,
+                              sweep)
 from rangereg_ros.core.types import ConfigError, FileFormatError, RegistrationError
 
 SUBCOMMANDS = {'align': align, 'odometry': odometry, 'evaluate': evaluate,
-               'simulate': simulate, 'play': play, 'motion': motion}
+               'simulate': simulate, 'play': play, 'motion': motion, 'sweep': sweep}
 
 EXIT_USAGE = 2
 

@@ -17,16 +17,12 @@ import sys
 import time
 
 import numpy as np
-from rangereg_ros.bag import bag_topics, is_bag, read_poses
 from rangereg_ros.cli import parse_sets
 from rangereg_ros.cli.evaluate import format_table
 from rangereg_ros.core.geometry import invert
-from rangereg_ros.eval.trajectory import (deviation, evaluate, read_trajectory, Trajectory,
-                                          write_trajectory)
+from rangereg_ros.eval.trajectory import deviation, evaluate, read_trajectory, write_trajectory
 from rangereg_ros.odometry.config import LASER_PRESET, NODE_DEFAULT_PRESET
-from rangereg_ros.odometry.node_config import node_configs
-from rangereg_ros.odometry.offline import (input_kind, MapCollector, open_input, OdometryRun,
-                                           run_pipeline)
+from rangereg_ros.odometry.offline import MapCollector, odometry_run, OdometryRun
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -97,25 +93,17 @@ def sibling(out: Path, tag: str, ext: str) -> Path:
 def run(args) -> int:
     if args.limit < 0:
         raise ValueError(f'--limit must be >= 0, got {args.limit}')
-    kind = input_kind(args.input, args.topic)
-    preset = args.config or (LASER_PRESET if kind == 'laser_scan' else NODE_DEFAULT_PRESET)
-    configs = node_configs(preset, parse_sets(args.set))
-    if kind == 'laser_scan' and configs.registration.dof != 'planar':
-        raise ValueError(f'{args.input} holds 2-D laser scans but the configuration {preset!r} '
-                         f'registers in 6 DoF; use --config {LASER_PRESET} (or a preset with '
-                         'dof: planar)')
-    total, scans = open_input(args.input, args.topic, configs.pipeline.deskew != 'false',
-                              args.scan_rate, on_skip=_warn)
     bar = None if args.quiet else progress_bar()
     collect = MapCollector() if args.plot else None
-    result = run_pipeline(scans, configs, args.crosscheck, total=total, progress=bar,
-                          on_skip=_warn, limit=args.limit,
-                          use_odometry=not args.no_wheel_odometry, on_scan=collect)
+    odo = odometry_run(args.input, args.config, parse_sets(args.set), args.topic,
+                       args.scan_rate, args.limit, not args.no_wheel_odometry,
+                       args.crosscheck, args.gt, stamped=args.format == 'tum', progress=bar,
+                       on_skip=_warn, on_scan=collect)
+    result, total = odo.run, odo.total
     if bar is not None:
         bar(result.total_input, total, result, final=True)
-    if not result.poses:
-        raise ValueError(f'{args.input}: no scan could be processed '
-                         f'({len(result.skipped)} skipped)')
+    if odo.error:
+        raise ValueError(odo.error)
     out = Path(args.out or f'odometry.{args.format}')
     stamps = np.array(result.stamps)
     poses = np.array(result.poses)
@@ -144,7 +132,7 @@ def run(args) -> int:
               f'{kiss_path}; '
               f'deviation from ours: mean {dt.mean():.4f} m, max {dt.max():.4f} m, final '
               f'{dt[-1]:.4f} m / {np.degrees(dr[-1]):.3f} deg ({dev_path})')
-    gt = _ground_truth(args)
+    gt = odo.ground_truth
     if args.plot:
         tracks = [('ours', poses)]
         if kiss_path is not None:
@@ -157,10 +145,10 @@ def run(args) -> int:
             tracks.append(('ground truth', gt.poses))
         plot_map(args.plot, collect.cloud(), tracks, f'{Path(args.input).name}: {n_ok} scans')
         print(f'plot {args.plot}')
-    if gt is not None:
-        est = Trajectory(poses, stamps if args.format == 'tum' or gt.stamps is not None
-                         else None)
-        print(format_table(evaluate(est, gt), 'ours vs ground truth'))
+    if odo.evaluation_error:
+        raise ValueError(odo.evaluation_error)
+    if odo.evaluation is not None:
+        print(format_table(odo.evaluation, 'ours vs ground truth'))
         if kiss_path is not None:
             print(format_table(evaluate(read_trajectory(kiss_path, args.format), gt),
                                'kiss-icp vs ground truth'))
@@ -186,14 +174,3 @@ def plot_map(path: str, cloud: np.ndarray, tracks, title: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
-
-
-def _ground_truth(args):
-    if args.gt:
-        return read_trajectory(args.gt)
-    if is_bag(args.input):
-        topics = bag_topics(args.input)
-        if topics.get('/ground_truth') == 'geometry_msgs/msg/PoseStamped':
-            stamps, poses = read_poses(args.input, '/ground_truth')
-            return Trajectory(poses, stamps)
-    return None

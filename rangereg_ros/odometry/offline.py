@@ -6,6 +6,9 @@ converters) or of a folder of scan files (read by the core readers); :func:`run_
 aligns them one after the other, as the node would, optionally with the kiss-icp
 cross-check on the same decoded scans. No ROS client library is needed; ``configs`` is the
 node's configuration (``.registration``, ``.pipeline``, ``.node``) as the node builds it.
+:func:`odometry_run` is one whole run of an input with a configuration (preset and
+overrides), evaluated against its ground truth when there is one: ``rangereg odometry``
+and each pair of ``rangereg sweep`` are that call.
 """
 
 from __future__ import annotations
@@ -13,18 +16,22 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 import time
-from typing import Callable, Iterable, Iterator, List, Optional, Tuple
+from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Tuple
 import warnings
 
 import numpy as np
-from rangereg_ros.bag import bag_topics, is_bag, LASERSCAN, read_scans, scan_count, scan_topic
+from rangereg_ros.bag import (bag_topics, is_bag, LASERSCAN, read_poses, read_scans, scan_count,
+                              scan_topic)
 from rangereg_ros.carmen import is_carmen, monotonic_stamps, pose2d_to_matrix, read_carmen
 from rangereg_ros.core.geometry import transform_points
 from rangereg_ros.core.io import CLOUD_EXTENSIONS, read_cloud
 from rangereg_ros.core.types import FileFormatError, RegistrationError
 from rangereg_ros.eval.crosscheck import KissIcpCrosscheck
+from rangereg_ros.eval.trajectory import Evaluation, evaluate, read_trajectory, Trajectory
 
+from .config import LASER_PRESET, NODE_DEFAULT_PRESET
 from .motion import guess_from_increment
+from .node_config import Configs, node_configs
 from .pipeline import ScanPipeline, ScanResult
 
 SkipCallback = Callable[[str], None]
@@ -273,4 +280,111 @@ def run_pipeline(scans: Iterable[InputScan], configs, crosscheck: bool = False,
             out.kiss_poses.append(T)
         if progress is not None:
             progress(out.total_input, total, out)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# One run of an input with a configuration
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class OdometryResult:
+    """
+    One :func:`odometry_run`: the trajectory, its configuration and its evaluation.
+
+    ``error`` is set (and ``run.poses`` empty) when no scan could be aligned;
+    ``evaluation_error`` when there is ground truth but the trajectory could not be
+    evaluated against it (e.g. no stamps in common).
+    """
+
+    input: str
+    kind: str                   # 'points' or 'laser_scan' (:func:`input_kind`)
+    preset: str                 # the preset used (the input kind's default when none given)
+    configs: Configs
+    run: OdometryRun
+    total: int                  # scans the input holds
+    ground_truth: Optional[Trajectory] = None
+    evaluation: Optional[Evaluation] = None
+    error: str = ''
+    evaluation_error: str = ''
+
+    @property
+    def stamps(self) -> np.ndarray:
+        return np.array(self.run.stamps, dtype=float)
+
+    @property
+    def poses(self) -> np.ndarray:
+        return np.array(self.run.poses, dtype=float).reshape(-1, 4, 4)
+
+
+def default_preset(kind: str) -> str:
+    """Return the preset the node and ``rangereg odometry`` use for an input kind."""
+    return LASER_PRESET if kind == 'laser_scan' else NODE_DEFAULT_PRESET
+
+
+def input_configs(path, preset: Optional[str] = None,
+                  overrides: Optional[Dict[str, Any]] = None,
+                  topic: Optional[str] = None) -> Tuple[str, str, Configs]:
+    """
+    ``(kind, preset, configs)`` for an input, as the node builds them for its input kind.
+
+    Without ``preset`` the kind's default (:func:`default_preset`); a 6-DoF configuration
+    for 2-D laser input raises ValueError.
+    """
+    kind = input_kind(path, topic)
+    preset = preset or default_preset(kind)
+    configs = node_configs(preset, overrides or {})
+    if kind == 'laser_scan' and configs.registration.dof != 'planar':
+        raise ValueError(f'{path} holds 2-D laser scans but the configuration {preset!r} '
+                         f'registers in 6 DoF; use --config {LASER_PRESET} (or a preset with '
+                         'dof: planar)')
+    return kind, preset, configs
+
+
+def ground_truth(path, gt_file=None) -> Optional[Trajectory]:
+    """Read an input's ground truth: ``gt_file`` (TUM/KITTI) or a bag's ``/ground_truth``."""
+    if gt_file:
+        return read_trajectory(gt_file)
+    if is_bag(path):
+        topics = bag_topics(path)
+        if topics.get('/ground_truth') == 'geometry_msgs/msg/PoseStamped':
+            stamps, poses = read_poses(path, '/ground_truth')
+            return Trajectory(poses, stamps)
+    return None
+
+
+def odometry_run(path, preset: Optional[str] = None,
+                 overrides: Optional[Dict[str, Any]] = None, topic: Optional[str] = None,
+                 scan_rate: float = 10.0, limit: int = 0, use_odometry: bool = True,
+                 crosscheck: bool = False, gt_file=None, stamped: bool = True,
+                 progress: Optional[ProgressCallback] = None, on_skip: SkipCallback = _warn,
+                 on_scan: Optional[ScanCallback] = None) -> OdometryResult:
+    """
+    Run the node's odometry over one input with one configuration, and evaluate it.
+
+    The configuration is built as the node builds it (:func:`input_configs`: ``preset``,
+    default by input kind, then the flat ``overrides``), the scans are those of
+    :func:`open_input` and go through :func:`run_pipeline`. With ground truth
+    (:func:`ground_truth`: ``gt_file`` or a bag's ``/ground_truth``) the trajectory is
+    evaluated with :func:`rangereg_ros.eval.trajectory.evaluate`, by stamps (``stamped``)
+    or, when neither side has stamps, by index.
+    """
+    if limit < 0:
+        raise ValueError(f'limit must be >= 0, got {limit}')
+    kind, preset, configs = input_configs(path, preset, overrides, topic)
+    gt = ground_truth(path, gt_file)
+    total, scans = open_input(path, topic, configs.pipeline.deskew != 'false', scan_rate,
+                              on_skip=on_skip)
+    run = run_pipeline(scans, configs, crosscheck, total=total, progress=progress,
+                       on_skip=on_skip, limit=limit, use_odometry=use_odometry,
+                       on_scan=on_scan)
+    out = OdometryResult(str(path), kind, preset, configs, run, total, gt)
+    if not run.poses:
+        out.error = f'{path}: no scan could be processed ({len(run.skipped)} skipped)'
+    elif gt is not None:
+        est = Trajectory(out.poses, out.stamps if stamped or gt.stamps is not None else None)
+        try:
+            out.evaluation = evaluate(est, gt)
+        except ValueError as err:
+            out.evaluation_error = str(err)
     return out
