@@ -5,8 +5,10 @@ Odometry over a stream of scans: the layer between the registration core and the
 code path), :mod:`.local_map` (the bounded voxel map), :mod:`.motion` (prediction and
 deskewing), :mod:`.config` (the pipeline's configuration), :mod:`.node_config` (the node's
 whole parameter schema as plain data), :mod:`.diagnostics` (the diagnostics policy, a pure
-function of a result) and :mod:`.offline` (scans from bags and folders through the pipeline,
-as ``rangereg odometry``). No ROS imports.
+function of a result), :mod:`.offline` (scans from bags, CARMEN logs and folders through the
+pipeline, as ``rangereg odometry``), :mod:`.sweep` (many inputs x configurations on Dask, as
+``rangereg sweep``) and :mod:`.frames` (the transform tree and base-frame poses the node
+publishes). No ROS imports.
 """
 
 from .config import LocalMapConfig, NODE_DEFAULT_PRESET, PipelineConfig

@@ -57,7 +57,9 @@ class OdometryRun:
     stamps: List[float] = field(default_factory=list)
     poses: List[np.ndarray] = field(default_factory=list)
     seconds: List[float] = field(default_factory=list)
+    indices: List[int] = field(default_factory=list)        # InputScan.index of each pose
     kiss_stamps: List[float] = field(default_factory=list)
+    kiss_indices: List[int] = field(default_factory=list)
     kiss_poses: List[np.ndarray] = field(default_factory=list)
     kiss_seconds: List[float] = field(default_factory=list)
     skipped: List[str] = field(default_factory=list)
@@ -257,6 +259,7 @@ def run_pipeline(scans: Iterable[InputScan], configs, crosscheck: bool = False,
             out.seconds.append(time.perf_counter() - t0)
             out.stamps.append(res.stamp_s)
             out.poses.append(res.T_odom_sensor)
+            out.indices.append(scan.index)
             if on_scan is not None:
                 on_scan(scan, res)
         # kiss-icp sees every decoded scan, whether or not ours aligned it.
@@ -277,6 +280,7 @@ def run_pipeline(scans: Iterable[InputScan], configs, crosscheck: bool = False,
                 continue
             out.kiss_seconds.append(time.perf_counter() - t1)
             out.kiss_stamps.append(scan.stamp_s)
+            out.kiss_indices.append(scan.index)
             out.kiss_poses.append(T)
         if progress is not None:
             progress(out.total_input, total, out)
