@@ -4,6 +4,8 @@
 # weights on a MAD scale and a 0.3 m gate against people walking by and glass, and a second
 # registration from rest whenever the motion prior leads to a fit 1.5x worse than usual (a
 # jittery stamp or a wrong spin would otherwise put the next scans in the wrong basin).
+# Degeneracy at an information ratio of 20, not the 3-D 50: point-to-line on laser lines
+# reaches only 40-100 in a straight corridor, ordinary 2-D scenes stay below 10.
 /**:
   ros__parameters:
     sampling:
@@ -37,3 +39,5 @@
       points_per_voxel: 4
       max_points: 50000
       max_range: 30.0
+    degeneracy:
+      threshold: 20.0

@@ -5,21 +5,22 @@ from __future__ import annotations
 from types import SimpleNamespace
 
 import pytest
-from rangereg_ros.odometry.diagnostics import (diagnose, Diagnosis, due, ERROR, OK,
-                                               Thresholds, WARN)
+from rangereg_ros.odometry.diagnostics import (degeneracy_reason, diagnose, Diagnosis,
+                                               direction_name, due, ERROR, OK, Thresholds,
+                                               WARN)
 
 TH = Thresholds(warn_rmse=0.2, error_rmse=1.0, warn_fitness=0.5, error_fitness=0.2,
                 crosscheck=0.5)
 
 
 def result(rmse=0.05, fitness=0.9, converged=True, degenerate=False, iterations=7,
-           first=False):
+           first=False, **pipeline):
     reg = None if first else SimpleNamespace(
         rmse=rmse, fitness=fitness, iterations=iterations, converged=converged,
         num_correspondences=1234,
         degeneracy=SimpleNamespace(condition_number=42.0 if not degenerate else 9e4,
                                    degenerate=degenerate))
-    return SimpleNamespace(registration=reg, timing={'register': 0.012})
+    return SimpleNamespace(registration=reg, timing={'register': 0.012}, **pipeline)
 
 
 def test_good_alignment_is_ok_with_every_value():
@@ -85,3 +86,45 @@ def test_due_publishes_on_force_level_change_or_period():
     assert due(WARN, OK, 0.0, 1.0)
     assert due(OK, OK, 0.0, 1.0, force=True)
     assert due(OK, OK, 0.0, 0.0)
+
+
+def test_directions_are_named_by_axis_or_spelled_out():
+    assert direction_name((0.99, 0.05, 0.0, 1.0)) == 'x'
+    assert direction_name((0.0, -1.0, 0.0)) == 'y'
+    assert direction_name((0.1, 0.0, 0.95)) == 'z'
+    assert direction_name((0.7, 0.7, 0.14)) == '(0.70, 0.70, 0.14)'
+    assert degeneracy_reason(((1.0, 0.0, 0.0, 1.0),)) == \
+        'degenerate along x (corridor): pose from the motion prior'
+    assert degeneracy_reason(((1.0, 0.0, 0.0, 0.4),)) == \
+        'degenerate along x (corridor): pose 40 % from the motion prior'
+    assert degeneracy_reason(((1.0, 0.0, 0.0, 1.0), (0.0, 1.0, 0.0, 1.0))) == \
+        'degenerate along x, y (open space): pose from the motion prior'
+
+
+def test_the_pipelines_degeneracy_warns_with_the_direction():
+    corridor = result(degenerate=True, degenerate_directions=((0.998, 0.06, 0.0, 1.0),),
+                      degeneracy_ratio=240.0)
+    d = diagnose(corridor, TH)
+    assert d.level == WARN
+    assert d.message == 'degenerate along x (corridor): pose from the motion prior'
+    assert d.values['degenerate_directions'] == 'x'
+    assert d.values['degeneracy_ratio'] == 240.0
+    assert d.values['degenerate'] is True and d.values['condition_number'] == 9e4
+    # analysed and not degenerate: the core's flag (rotations about the map origin) stays a
+    # value and does not warn
+    street = diagnose(result(degenerate=True, degenerate_directions=(),
+                             degeneracy_ratio=8.0), TH)
+    assert street.level == OK and street.message == 'ok'
+    assert street.values['degeneracy_ratio'] == 8.0
+    assert street.values['degenerate_directions'] == ''
+    # not analysed (degeneracy.threshold: 0): the core's flag warns as before
+    off = diagnose(result(degenerate=True, degenerate_directions=(), degeneracy_ratio=0.0),
+                   TH)
+    assert off.level == WARN and 'degenerate geometry (condition number 9e+04)' in off.message
+    assert 'degeneracy_ratio' not in off.values
+    # with a worse problem, the worst level still wins and both reasons are given
+    bad = diagnose(result(rmse=1.5, degenerate_directions=((0.0, 0.0, 1.0, 0.5),),
+                          degeneracy_ratio=60.0), TH)
+    assert bad.level == ERROR
+    assert bad.message.endswith('degenerate along z (corridor): pose 50 % from the motion '
+                                'prior')

@@ -95,10 +95,16 @@ def run(args) -> int:
         raise ValueError(f'--limit must be >= 0, got {args.limit}')
     bar = None if args.quiet else progress_bar()
     collect = MapCollector() if args.plot else None
+    degenerate = []
+
+    def on_scan(scan, res) -> None:
+        degenerate.append(max((d[3] for d in res.degenerate_directions), default=0.0))
+        if collect is not None:
+            collect(scan, res)
     odo = odometry_run(args.input, args.config, parse_sets(args.set), args.topic,
                        args.scan_rate, args.limit, not args.no_wheel_odometry,
                        args.crosscheck, args.gt, stamped=args.format == 'tum', progress=bar,
-                       on_skip=_warn, on_scan=collect)
+                       on_skip=_warn, on_scan=on_scan)
     result, total = odo.run, odo.total
     if bar is not None:
         bar(result.total_input, total, result, final=True)
@@ -111,6 +117,9 @@ def run(args) -> int:
     n_ok = len(result.poses)
     print(f'{n_ok} of {result.total_input} scans aligned ({len(result.skipped)} skipped), '
           f'{result.ms_per_scan:.1f} ms/scan; trajectory {out}')
+    print(f'{sum(d > 0 for d in degenerate)} of {n_ok} scans degenerate '
+          f'({sum(d >= 0.5 for d in degenerate)} with at least half of the motion along the '
+          'weak direction from the motion prior; degeneracy.threshold)')
     kiss_path = None
     if args.crosscheck:
         kp = np.array(result.kiss_poses).reshape(-1, 4, 4)

@@ -84,6 +84,31 @@ class LocalMapConfig:
 
 
 @dataclass(frozen=True)
+class DegeneracyConfig:
+    """
+    Degenerate scenes (corridors, tunnels): the motion prior where a scan constrains nothing.
+
+    Per scan, the registration's covariance is moved to the scan's centroid and the rotation
+    marginalised; a translation direction whose information is ``ratio`` times below the
+    best-constrained direction's takes its component of the pose increment from the
+    prediction (solution remapping, Zhang, Kaess and Singh, ICRA 2016): not at all up to
+    ``ratio = threshold / 2``, half at ``threshold``, wholly from ``2 threshold`` on
+    (log-linear between, so that a direction that comes and goes does not switch the pose).
+    """
+
+    threshold: float = field(default=50.0, metadata={
+        'doc': 'information ratio (best / weakest translation direction, rotation marginalised) '
+               'at which the pose takes half of its motion along the weak direction from the '
+               'motion prior; none below threshold/2, all of it from 2 x threshold; 0 disables',
+        'range': (0.0, 1.0e12)})
+
+    def __post_init__(self) -> None:
+        if 0.0 < self.threshold < 2.0:
+            raise ValueError(f'degeneracy.threshold must be 0 (off) or at least 2, got '
+                             f'{self.threshold}')
+
+
+@dataclass(frozen=True)
 class PipelineConfig:
     """Keys of the odometry pipeline that are not part of the registration core."""
 
@@ -128,6 +153,7 @@ class PipelineConfig:
         'doc': 'pose of the first scan in the odom (or model) frame: x y z [m] roll pitch yaw '
                '[rad]'})
     local_map: LocalMapConfig = field(default_factory=LocalMapConfig)   # nested section
+    degeneracy: DegeneracyConfig = field(default_factory=DegeneracyConfig)   # nested section
 
     def __post_init__(self) -> None:
         mode = DeskewMode(deskew_text(self.deskew))

@@ -34,6 +34,35 @@ class Thresholds:
                    crosscheck=float(params['crosscheck.threshold']))
 
 
+def direction_name(direction) -> str:
+    """
+    Name a unit direction (x, y, z[, ...]): its axis when within about 25 deg of one, else it.
+
+    ``(0.99, 0.05, 0.0)`` -> ``'x'``; ``(0.7, 0.7, 0.1)`` -> ``'(0.70, 0.70, 0.10)'``.
+    """
+    v = [float(a) for a in list(direction)[:3]]
+    i = max(range(3), key=lambda k: abs(v[k]))
+    if abs(v[i]) >= 0.9:
+        return 'xyz'[i]
+    return '(' + ', '.join(f'{a:.2f}' for a in v) + ')'
+
+
+def degeneracy_reason(directions) -> str:
+    """
+    One line for the degenerate directions of a scan (:attr:`ScanResult.degenerate_directions`).
+
+    ``directions`` holds ``(x, y, z, share)``: a unit vector in the sensor frame and the share
+    of the motion along it taken from the prediction. One direction is a corridor or tunnel,
+    more are open space: ``'degenerate along x (corridor): pose from the motion prior'``,
+    ``'... pose 40 % from the motion prior'`` when the largest share is below 1.
+    """
+    names = ', '.join(direction_name(d) for d in directions)
+    kind = 'corridor' if len(directions) == 1 else 'open space'
+    share = max((float(d[3]) if len(d) > 3 else 1.0) for d in directions)
+    part = '' if share >= 0.995 else f'{100.0 * share:.0f} % '
+    return f'degenerate along {names} ({kind}): pose {part}from the motion prior'
+
+
 @dataclass
 class Diagnosis:
     """Level (OK, WARN or ERROR), a one-line message and the values to report."""
@@ -54,7 +83,11 @@ def diagnose(result: Any, thresholds: Thresholds, counters: Optional[Mapping[str
     ``degeneracy``; ``timing['register']``), or None when the scan failed (ERROR with
     ``last_error``). A result without a registration is the first scan. ``counters``
     (received, processed, ...) lead the values; ``crosscheck_deviation`` is None when kiss-icp
-    does not run.
+    does not run. A result that carries the pipeline's degeneracy analysis
+    (``degeneracy_ratio`` > 0, ``degenerate_directions``) WARNs when a direction took motion
+    from the prior, naming it (:func:`degeneracy_reason`); the core's own ``degenerate``
+    flag, which the rotations about the map origin raise on ordinary street scans, then
+    stays a value. Without that analysis (``degeneracy.threshold: 0``) the core's flag WARNs.
     """
     level, reasons = OK, []
     values: Dict[str, Any] = dict(counters or {})
@@ -80,7 +113,15 @@ def diagnose(result: Any, thresholds: Thresholds, counters: Optional[Mapping[str
         if not reg.converged:
             level = max(level, WARN)
             reasons.append(f'not converged in {reg.iterations} iterations')
-        if reg.degeneracy.degenerate:
+        weak = tuple(getattr(result, 'degenerate_directions', ()) or ())
+        ratio = float(getattr(result, 'degeneracy_ratio', 0.0) or 0.0)
+        if ratio > 0.0:
+            values.update({'degeneracy_ratio': ratio,
+                           'degenerate_directions': ', '.join(direction_name(d) for d in weak)})
+        if weak:
+            level = max(level, WARN)
+            reasons.append(degeneracy_reason(weak))
+        elif reg.degeneracy.degenerate and not ratio > 0.0:
             level = max(level, WARN)
             reasons.append(f'degenerate geometry (condition number '
                            f'{reg.degeneracy.condition_number:.3g})')

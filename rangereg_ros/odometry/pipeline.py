@@ -13,7 +13,9 @@ runs the same code path with the same parameters:
    Sec. III-A), or an external guess (e.g. wheel odometry increments);
 5. ICP with the core :class:`~rangereg_ros.core.icp.Registration` against the reference:
    the previous scan, a bounded local voxel map of recent aligned scans (KISS-ICP Sec. III-C),
-   or a fixed model read from a file;
+   or a fixed model read from a file; along translation directions the scan hardly
+   constrains (a corridor, a tunnel) the pose keeps the prediction (``degeneracy.threshold``,
+   :meth:`ScanPipeline._prior_where_degenerate`);
 6. map update.
 
 The instant of a pose: ``ScanResult.T_odom_sensor`` is the sensor's pose at
@@ -49,8 +51,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from rangereg_ros.core.config import default_config, RegistrationConfig
-from rangereg_ros.core.geometry import (invert, pose_from_xyzrpy, project_planar,
-                                        transform_points)
+from rangereg_ros.core.geometry import (invert, make_transform, orthonormalize,
+                                        pose_from_xyzrpy, project_planar, se3_exp, se3_log,
+                                        skew, transform_points)
 from rangereg_ros.core.icp import Registration
 from rangereg_ros.core.io import load_model, model_points, write_ply
 from rangereg_ros.core.types import RegistrationError, Transform
@@ -79,6 +82,11 @@ class ScanResult:
     source_rows: Optional[np.ndarray] = None   # rows of ``points`` registered (None: all)
     deskewed: bool = False             # the points were deskewed with per-point times
     sweep_offset_s: float = 0.0        # stamp_s minus the header stamp (the sweep's middle)
+    # translation directions the scan hardly constrained (x, y, z unit vector in the sensor
+    # frame, the share of the motion along it taken from the prediction; degeneracy.*), and
+    # the best / worst translation information ratio (0: not analysed)
+    degenerate_directions: Tuple[Tuple[float, float, float, float], ...] = ()
+    degeneracy_ratio: float = 0.0
 
     @property
     def rmse(self) -> float:
@@ -358,6 +366,7 @@ class ScanPipeline:
         pose = guess
         if self.config.reference == 'model' or self.pose is not None:
             result, pose = self._align_checked(pts, source, guess)
+        pose, weak, weak_ratio = self._prior_where_degenerate(guess, result, pose, source)
         if self.planar:
             pose = project_planar(pose)
         if not np.isfinite(pose).all():
@@ -397,6 +406,7 @@ class ScanPipeline:
             num_input=int(np.asarray(points).shape[0]), num_valid=int(pts.shape[0]),
             initial_guess=guess, first=first, index=self.count - 1, source_rows=source_rows,
             deskewed=deskewed, sweep_offset_s=sweep_offset,
+            degenerate_directions=weak, degeneracy_ratio=weak_ratio,
             timing={'preprocess': t1 - t0, 'register': t2 - t1, 'map': t3 - t2,
                     'total': t3 - t0})
 
@@ -446,6 +456,73 @@ class ScanPipeline:
         if result is None or alt.rmse < result.rmse:
             return alt, alt_pose
         return result, pose
+
+    def _prior_where_degenerate(self, prior: Transform, result: Any, pose: Transform,
+                                source: np.ndarray) -> Tuple[Transform, Tuple, float]:
+        """
+        Keep the prediction's translation along the directions the scan does not constrain.
+
+        Degeneracy-aware ICP's solution remapping (Zhang, Kaess and Singh, ICRA 2016) on the
+        converged result. The core's covariance ``sigma^2 H^-1`` is over twists (rx, ry, rz,
+        tx, ty, tz), rotation first, of left increments in the registration target's frame
+        (odom or the model; the previous scan's sensor frame for ``reference: previous``),
+        rotating about that frame's origin. It is moved to the registered scan's centroid,
+        where rotation and translation separate, and the rotation is marginalised (the Schur
+        complement of the translation information). The increment from the prediction to the
+        ICP pose, a twist at the centroid (``se3_log``), then loses the part ``share`` of its
+        component along each weak eigen-direction: with ``rho`` = best / its information,
+        ``share`` = 0 up to ``rho = threshold / 2``, 1/2 at ``threshold``, 1 from twice it
+        (log-linear; :class:`~.config.DegeneracyConfig`). Share 1 is Zhang's projection onto
+        the well-conditioned directions. Planar results stay planar (their covariance holds
+        rz, tx, ty only, and the centroid is taken at z = 0). Not the core's ``Degeneracy``:
+        its rotations about the target's origin, scaled by the scan's radius, flag roll and
+        pitch in every simulated street scan (condition numbers 100-600, a corridor's too).
+
+        Returns the pose, ``((x, y, z, share), ...)`` for the directions with a share (unit
+        vectors in the sensor frame, largest component positive), and the ratio of the best
+        to the worst translation information (0 when not analysed).
+        """
+        threshold = self.config.degeneracy.threshold
+        cov = None if result is None else np.asarray(result.covariance, dtype=float)
+        if not threshold or cov is None or cov.shape != (6, 6) or not np.isfinite(cov).all():
+            return pose, (), 0.0
+        T_odom_target = self.pose if self.config.reference == 'previous' else np.eye(4)
+        T_ts = invert(T_odom_target) @ pose
+        T_tp = invert(T_odom_target) @ prior
+        c = transform_points(T_ts, source).mean(axis=0)
+        if self.planar:
+            c[2] = 0.0
+        ad = np.eye(6)
+        ad[3:, :3] = -skew(c)                     # the same twist at c: v_c = v - c x w
+        cov_c = ad @ cov @ ad.T
+        rot, trans = ((np.array([2]), np.array([3, 4])) if self.planar
+                      else (np.arange(3), np.arange(3, 6)))
+        n = len(rot)
+        info = np.linalg.pinv(cov_c[np.ix_(np.r_[rot, trans], np.r_[rot, trans])])
+        schur = info[n:, n:] - info[n:, :n] @ np.linalg.pinv(info[:n, :n]) @ info[:n, n:]
+        lam, vec = np.linalg.eigh(0.5 * (schur + schur.T))
+        lam = np.clip(lam, 0.0, None)
+        if not lam[-1] > 0.0:
+            return pose, (), 0.0
+        with np.errstate(divide='ignore'):
+            rho = lam[-1] / lam
+        share = np.clip(0.5 + np.log(rho / threshold) / np.log(4.0), 0.0, 1.0)
+        weak = share > 0.0
+        if not weak.any():
+            return pose, (), float(rho[0])
+        M = np.zeros((6, int(weak.sum())))
+        M[trans] = vec[:, weak]
+        C = make_transform(np.eye(3), c)
+        xi = se3_log(invert(C) @ T_ts @ invert(T_tp) @ C)
+        xi = xi - M @ (share[weak] * (M.T @ xi))
+        # re-orthonormalised as the core leaves its results: the prediction is carried on
+        T_ts = orthonormalize(C @ se3_exp(xi) @ invert(C) @ T_tp)
+        dirs = []
+        for e, w in zip((T_ts[:3, :3].T @ M[3:]).T, share[weak]):
+            e = e / np.linalg.norm(e)
+            e = e if e[np.argmax(np.abs(e))] > 0 else -e
+            dirs.append((float(e[0]), float(e[1]), float(e[2]), float(w)))
+        return T_odom_target @ T_ts, tuple(dirs), float(rho[0])
 
     # ------------------------------------------------------------------ deskew
     def _warn_once(self, key: str, message: str) -> None:

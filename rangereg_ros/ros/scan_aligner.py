@@ -92,7 +92,7 @@ class ScanAligner(Node):
         self._busy = False
         self._stop = False
         self.stats: Dict[str, int] = {'received': 0, 'processed': 0, 'skipped': 0,
-                                      'dropped_invalid': 0, 'failed': 0}
+                                      'dropped_invalid': 0, 'failed': 0, 'degenerate': 0}
         self.last_drop_reason = ''
         self.last_result = None
         self._warned_frames = False
@@ -343,6 +343,7 @@ class ScanAligner(Node):
             self.extrinsic = X
             self._T_out_ref = base.T_out_ref
             self.stats['processed'] += 1
+            self.stats['degenerate'] += bool(res.degenerate_directions)   # prior along them
             self.last_result = res
             self._last_error = ''
             # kept in the sensor frame with its pose; ~/analyze_motion transforms on demand
