@@ -126,9 +126,10 @@ def run(args) -> int:
         kstamps = np.array(result.kiss_stamps)
         kiss_path = sibling(out, 'kiss_icp', out.suffix)
         write_trajectory(kiss_path, kstamps, kp, args.format)
-        # per-scan deviation on the scans both aligned
-        kidx = {round(t, 9): i for i, t in enumerate(kstamps)}
-        both = [(i, kidx[round(t, 9)]) for i, t in enumerate(stamps) if round(t, 9) in kidx]
+        # per-scan deviation on the scans both aligned, paired by scan (their stamps differ
+        # for deskewed scans: ours is the sweep's middle)
+        kidx = {k: i for i, k in enumerate(result.kiss_indices)}
+        both = [(i, kidx[k]) for i, k in enumerate(result.indices) if k in kidx]
         bi = np.array([b[0] for b in both], dtype=int)
         bk = np.array([b[1] for b in both], dtype=int)
         dt, dr = deviation(poses[bi], kp[bk])
