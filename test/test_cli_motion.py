@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import json
 
+from conftest import DATA_DIR
 import numpy as np
 import pytest
-
 from rangereg_ros.cli.main import main
 from rangereg_ros.core.io import read_cloud
 
@@ -83,3 +83,11 @@ def test_cli_motion_missing_file(pair, capsys):
     d, _, _ = pair
     assert main(['motion', str(d / 'nope.txt'), str(d / 'after.txt')]) == 2
     assert 'nope.txt' in capsys.readouterr().err
+
+
+def test_cli_motion_refuses_2d_curves(capsys):
+    # the shared fish pair is N x 2: zero-padded it used to give a field of 1e-17 m, exit 0
+    fish = DATA_DIR / 'cpd_nonrigid_probreg'
+    assert main(['motion', str(fish / 'fish_source.txt'), str(fish / 'fish_target.txt')]) == 2
+    err = capsys.readouterr().err
+    assert '2-D points (a curve)' in err and err.count('\n') == 1

@@ -11,7 +11,7 @@ from typing import Any, Dict, Optional
 import numpy as np
 from rangereg_ros.cli import CliError, parse_sets
 from rangereg_ros.core.config import read_yaml_config
-from rangereg_ros.core.io import read_points, write_ply
+from rangereg_ros.core.io import read_cloud, write_ply
 from rangereg_ros.core.nonrigid import MotionConfig, NonrigidMotion
 from rangereg_ros.core.types import ConfigError
 
@@ -123,6 +123,16 @@ def _plot(path: str, result) -> None:
     plt.close(fig)
 
 
+def _surface(path: str):
+    """Read the points of a surface file; 2-D data (a curve, N x 2) is refused, not padded."""
+    cloud = read_cloud(path)
+    if cloud.dim == 2:
+        raise CliError(f'{path} holds 2-D points (a curve): the motion field needs a surface '
+                       '(each point\'s principal frame and normal are 3-D); curves are not '
+                       'supported yet')
+    return cloud.points
+
+
 def run(args) -> int:
     cfg = _load_config(args)
     if args.interpolate < 0:
@@ -131,7 +141,7 @@ def run(args) -> int:
         raise CliError('--interpolate needs --out FILE to name the intermediate surfaces')
     if args.out and Path(args.out).suffix.lower() not in ('.ply', '.npz'):
         raise CliError(f'--out {args.out}: unknown extension; use .ply or .npz')
-    before, after = read_points(args.before), read_points(args.after)
+    before, after = _surface(args.before), _surface(args.after)
     pairs = (_ground_truth(args.correspondence, before.shape[0], after.shape[0])
              if args.correspondence else None)
 
