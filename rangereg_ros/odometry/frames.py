@@ -271,15 +271,19 @@ class BaseTracker:
             if self._reseeded and self._last is not None:
                 # odom stays where it was; map -> odom takes the jump
                 self._T_map_odom = T_map_base @ invert(self._last[1])
-            T_odom_base = invert(self._T_map_odom) @ T_map_base
             A = invert(self._T_map_odom)          # pipeline frame (map) -> odom
+            T_odom_base = A @ T_map_base
             T_out_ref = np.eye(4)
         else:
             T_map_base = None
             T_odom_base = X @ T_ref_sensor @ X_inv
             A = X
             T_out_ref = X
-        C_odom = None if C_left is None else adjoint(A) @ C_left @ adjoint(A).T
+        if C_left is None:
+            C_odom = None
+        else:
+            Ad = adjoint(A)
+            C_odom = Ad @ C_left @ Ad.T
         twist, C_twist = None, np.diag([UNKNOWN_VARIANCE] * 6)
         if self._last is not None and not self._reseeded and stamp_s > self._last[0]:
             dt = stamp_s - self._last[0]

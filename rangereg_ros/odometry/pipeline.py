@@ -435,17 +435,16 @@ class ScanPipeline:
         registered again from the last pose (no motion), and the lower-RMSE alignment is kept.
         """
         k = self.config.motion_prior_retry
+        if not (k > 0 and self.pose is not None):
+            return self._align(pts, source, guess)
         try:
             result, pose = self._align(pts, source, guess)
         except RegistrationError:
-            if not (k > 0 and self.pose is not None):
-                raise
             result, pose = None, None
-        if not (k > 0 and self.pose is not None):
-            return result, pose
-        typical = float(np.median(self._recent_rmse)) if self._recent_rmse else np.inf
-        if result is not None and result.rmse <= k * typical:
-            return result, pose
+        else:
+            typical = float(np.median(self._recent_rmse)) if self._recent_rmse else np.inf
+            if result.rmse <= k * typical:
+                return result, pose
         try:
             alt, alt_pose = self._align(pts, source, self.pose)
         except RegistrationError:
@@ -483,8 +482,10 @@ class ScanPipeline:
         to the worst translation information (0 when not analysed).
         """
         threshold = self.config.degeneracy.threshold
-        cov = None if result is None else np.asarray(result.covariance, dtype=float)
-        if not threshold or cov is None or cov.shape != (6, 6) or not np.isfinite(cov).all():
+        if not threshold or result is None:
+            return pose, (), 0.0
+        cov = np.asarray(result.covariance, dtype=float)
+        if cov.shape != (6, 6) or not np.isfinite(cov).all():
             return pose, (), 0.0
         T_odom_target = self.pose if self.config.reference == 'previous' else np.eye(4)
         T_ts = invert(T_odom_target) @ pose
