@@ -135,14 +135,18 @@ def _field_table(msg: Any) -> Dict[str, Tuple[int, str, int]]:
     return table
 
 
-def cloud_fields(msg: Any, names: Sequence[str]) -> Dict[str, np.ndarray]:
+def cloud_fields(msg: Any, names: Sequence[str],
+                 table: Optional[Dict[str, Tuple[int, str, int]]] = None
+                 ) -> Dict[str, np.ndarray]:
     """
     Decode the named fields of a PointCloud2 to (N,) arrays (first element if count > 1).
 
     Handles any field order and padding, ``row_step > width * point_step`` (organised
     clouds), big-endian data and every PointField datatype. Rows are ordered row-major.
+    ``table`` is the message's :func:`_field_table` when the caller already built it.
     """
-    table = _field_table(msg)
+    if table is None:
+        table = _field_table(msg)
     missing = [n for n in names if n not in table]
     if missing:
         have = ', '.join(table) or 'none'
@@ -193,10 +197,6 @@ def cloud_fields(msg: Any, names: Sequence[str]) -> Dict[str, np.ndarray]:
             col = col[:, 0]
         out[nm] = col
     return out
-
-
-def cloud_field_names(msg: Any) -> Tuple[str, ...]:
-    return tuple(str(f.name) for f in msg.fields)
 
 
 @dataclass(frozen=True)
@@ -390,7 +390,7 @@ def cloud_to_points(msg: Any, with_times: Any = True, time_field: Optional[str] 
         tfield = None
     if tfield is not None:
         names.append(tfield)
-    cols = cloud_fields(msg, names)
+    cols = cloud_fields(msg, names, table or None)
     with np.errstate(invalid='ignore', over='ignore'):
         pts = _packed_xyz(msg, cols['x'])
         if pts is None:

@@ -84,10 +84,11 @@ def _centred(p: Points, q: Points, w: FloatArray):
 
 def _pairs_in(p, q, w, planar: bool):
     """Float arrays of the paired points and weights (unit weights when None); planar: z = 0."""
-    p = np.array(p, dtype=float)
-    q = np.array(q, dtype=float)
+    p = np.asarray(p, dtype=float)
+    q = np.asarray(q, dtype=float)
     w = np.ones(len(p)) if w is None else np.asarray(w, dtype=float)
-    if planar:
+    if planar:   # copy only here: the callers' arrays stay untouched
+        p, q = p.copy(), q.copy()
         p[:, 2] = 0.0
         q[:, 2] = 0.0
     return p, q, w

@@ -726,10 +726,11 @@ class Simulator:
                             np.broadcast_to(se, (n_az, elev.size))], axis=-1)
         t_rel = np.broadcast_to(az_times[:, None] - self.stamp_offset, (n_az, elev.size))
         t_scan = index / self.rate
+        T_stamp = self.trajectory.pose(t_scan + self.stamp_offset)[0]
         if sweep:
             T = self.trajectory.pose(t_scan + az_times)           # per column
         else:
-            T = np.broadcast_to(self.trajectory.pose(t_scan + self.stamp_offset), (n_az, 4, 4))
+            T = np.broadcast_to(T_stamp, (n_az, 4, 4))
         d_site = np.einsum('aij,abj->abi', T[:, :3, :3], d_local)
         o_site = np.broadcast_to(T[:, None, :3, 3], d_site.shape)
         rng_, nrm, refl = self.scene.raycast(o_site.reshape(-1, 3), d_site.reshape(-1, 3),
@@ -743,7 +744,7 @@ class Simulator:
         intensity = intensity * (1.0 + 0.05 * rng.standard_normal(r.shape))
         ring = np.broadcast_to(np.arange(elev.size), (n_az, elev.size)).reshape(-1)
         pts = dl[ok] * r[ok, None]
-        T_world_sensor = self.T_world_site @ self.trajectory.pose(t_scan + self.stamp_offset)[0]
+        T_world_sensor = self.T_world_site @ T_stamp
         out = SimScan(index=index, stamp=self.stamp(index), points=pts,
                       intensity=np.clip(intensity[ok], 0, 255), ring=ring[ok].astype(np.uint16),
                       times=t_rel.reshape(-1)[ok].copy() if sweep else None,
