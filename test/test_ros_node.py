@@ -20,7 +20,8 @@ from rangereg_ros.odometry import ScanPipeline
 from rangereg_ros.core.types import ConfigError
 from rangereg_ros import messages
 from rangereg_ros.ros.scan_aligner import ScanAligner
-from rangereg_ros.ros.tf_io import fill_transform, STATIC_QOS
+from rangereg_ros.ros.tf_io import fill_transform, STATIC_QOS, tf_message
+from rangereg_ros.ros.tf_io import transform_to_matrix
 from rcl_interfaces.msg import ParameterType
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
@@ -577,28 +578,14 @@ T_MAST_LIDAR = pose(0.1, -0.05, 0.3, pitch=0.15, yaw=0.3)
 X = T_BASE_MAST @ T_MAST_LIDAR
 
 
-def static_tf(*chain):
-    msg = TFMessage()
-    for parent, child, T in chain:
-        ts = TransformStamped(child_frame_id=child)
-        ts.header.frame_id = parent
-        fill_transform(T, ts.transform)
-        msg.transforms.append(ts)
-    return msg
-
-
-MOUNT = static_tf(('base_link', 'mast', T_BASE_MAST), ('mast', 'lidar', T_MAST_LIDAR))
+MOUNT = tf_message([('base_link', 'mast', T_BASE_MAST), ('mast', 'lidar', T_MAST_LIDAR)])
 
 
 def latest_tf(h, parent, child):
     for msg in reversed(h.got['tf']):
         for ts in msg.transforms:
             if ts.header.frame_id == parent and ts.child_frame_id == child:
-                t, q = ts.transform.translation, ts.transform.rotation
-                p = PoseStamped().pose
-                p.position.x, p.position.y, p.position.z = t.x, t.y, t.z
-                p.orientation = q
-                return messages.stamp_to_sec(ts.header.stamp), messages.pose_to_matrix(p)
+                return messages.stamp_to_sec(ts.header.stamp), transform_to_matrix(ts.transform)
     return None
 
 
@@ -657,9 +644,9 @@ def test_missing_extrinsic_falls_back_to_identity_once_with_a_warning(make, rng)
 def test_bad_static_transforms_are_refused_with_the_reason(context, make, rng):
     tf_node = rclpy.create_node('static_tf', context=context, start_parameter_services=False)
     tf_pub = tf_node.create_publisher(TFMessage, '/tf_static', STATIC_QOS)
-    bad = static_tf(('base_link', 'mast', T_BASE_MAST), ('mast', 'lidar', T_MAST_LIDAR),
-                    ('lidar', 'base_link', np.eye(4)), ('base_link', 'cam', np.eye(4)),
-                    ('base_link', 'gps', np.eye(4)))
+    bad = tf_message([('base_link', 'mast', T_BASE_MAST), ('mast', 'lidar', T_MAST_LIDAR),
+                      ('lidar', 'base_link', np.eye(4)), ('base_link', 'cam', np.eye(4)),
+                      ('base_link', 'gps', np.eye(4))])
     bad.transforms[3].transform.rotation.w = 2.0
     bad.transforms[4].transform.translation.x = float('nan')
     tf_pub.publish(bad)

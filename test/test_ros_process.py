@@ -11,13 +11,13 @@ import time
 
 from ament_index_python.packages import get_package_prefix
 from conftest import assert_transform_close, DATA_DIR, pose, REPO, room_scan
-from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped, TransformStamped
+from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 import numpy as np
 import pytest
 from rangereg_ros import messages
 from rangereg_ros.core.geometry import invert
 from rangereg_ros.core.io import write_ply
-from rangereg_ros.ros.tf_io import fill_transform, STATIC_QOS
+from rangereg_ros.ros.tf_io import STATIC_QOS, tf_message, transform_to_matrix
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import PointCloud2
@@ -185,13 +185,7 @@ class Feeder:
         return pred()
 
     def publish_mount(self):
-        msg = TFMessage()
-        for parent, child, T in MOUNT:
-            ts = TransformStamped(child_frame_id=child)
-            ts.header.frame_id = parent
-            fill_transform(T, ts.transform)
-            msg.transforms.append(ts)
-        self.static.publish(msg)
+        self.static.publish(tf_message(MOUNT))
 
     def scan(self, k, stamp, wait=True):
         header = Header(frame_id='lidar', stamp=messages.sec_to_stamp(stamp))
@@ -207,11 +201,8 @@ class Feeder:
         for msg in reversed(self.tf):
             for ts in msg.transforms:
                 if (ts.header.frame_id, ts.child_frame_id) == (parent, child):
-                    p = PoseStamped().pose
-                    t = ts.transform.translation
-                    p.position.x, p.position.y, p.position.z = t.x, t.y, t.z
-                    p.orientation = ts.transform.rotation
-                    return messages.stamp_to_sec(ts.header.stamp), messages.pose_to_matrix(p)
+                    return (messages.stamp_to_sec(ts.header.stamp),
+                            transform_to_matrix(ts.transform))
         return None
 
     def close(self):

@@ -69,7 +69,7 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, qos_profile_
                        ReliabilityPolicy)
 from rclpy.task import Future
 from sensor_msgs.msg import LaserScan, PointCloud2
-from std_msgs.msg import Float64
+from std_msgs.msg import Float64, Header
 from std_srvs.srv import Trigger
 from threadpoolctl import threadpool_limits
 from visualization_msgs.msg import Marker, MarkerArray
@@ -431,8 +431,8 @@ class ScanAligner(Node):
         if self._res_pub.get_subscription_count() > 0:
             rc = res.residual_cloud()
             self._res_pub.publish(messages.points_to_cloud(
-                transform_points(base.T_out_ref, rc[:, :3]), self._header(stamp, pose_frame),
-                residual=rc[:, 3], weight=rc[:, 4]))
+                transform_points(base.T_out_ref, rc[:, :3]),
+                Header(stamp=stamp, frame_id=pose_frame), residual=rc[:, 3], weight=rc[:, 4]))
         self._publish_local_map(stamp, odom_frame, base)
         if cc is not None:
             cps = PoseStamped()
@@ -445,13 +445,6 @@ class ScanAligner(Node):
         self._last_elapsed = elapsed
         self._publish_diagnostics(res)
 
-    @staticmethod
-    def _header(stamp, frame_id: str):
-        hdr = PoseStamped().header
-        hdr.stamp = stamp
-        hdr.frame_id = frame_id
-        return hdr
-
     def _publish_local_map(self, stamp, odom_frame: str, base) -> None:
         """~/local_map in odometry mode, only while subscribed, at most once a period."""
         if base.T_map_base is not None or self._local_map_pub.get_subscription_count() == 0:
@@ -463,15 +456,15 @@ class ScanAligner(Node):
         with self._lock:
             pts = self.pipeline.map_points()
         self._local_map_pub.publish(messages.points_to_cloud(
-            transform_points(base.T_out_ref, pts), self._header(stamp, odom_frame)))
+            transform_points(base.T_out_ref, pts), Header(stamp=stamp, frame_id=odom_frame)))
 
     def _publish_prior_map(self) -> None:
         """~/map: the prior map (reference: model) in map_frame, once (transient-local)."""
         if self.configs.pipeline.reference != 'model':
             return
-        pts = self.pipeline.map_points()
-        self._map_pub.publish(messages.points_to_cloud(
-            pts, self._header(self.get_clock().now().to_msg(), self.configs.node['map_frame'])))
+        header = Header(stamp=self.get_clock().now().to_msg(),
+                        frame_id=self.configs.node['map_frame'])
+        self._map_pub.publish(messages.points_to_cloud(self.pipeline.map_points(), header))
 
     # ------------------------------------------------------------------ frames
     def _extrinsic_for(self, sensor_frame: str) -> np.ndarray:

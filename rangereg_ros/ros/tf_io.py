@@ -56,6 +56,28 @@ def fill_transform(T: np.ndarray, tf: Any) -> Any:
     return tf
 
 
+def transform_to_matrix(tf: Any) -> np.ndarray:
+    """geometry_msgs/Transform -> 4x4 ``T`` (the quaternion is normalised)."""
+    t, q = transform_to_parts(tf)
+    T = np.eye(4)
+    T[:3, :3] = quat_to_matrix(np.asarray(q, dtype=float))[0]
+    T[:3, 3] = t
+    return T
+
+
+def tf_message(transforms: Iterable[Tuple[str, str, np.ndarray]], stamp: Any = None) -> Any:
+    """``(parent, child, T_parent_child)`` triples -> one tf2_msgs/TFMessage stamped ``stamp``."""
+    msg = TFMessage()
+    for parent, child, T in transforms:
+        ts = TransformStamped(child_frame_id=child)
+        ts.header.frame_id = parent
+        if stamp is not None:
+            ts.header.stamp = stamp
+        fill_transform(T, ts.transform)
+        msg.transforms.append(ts)
+    return msg
+
+
 class _Waitable:
     """``wait``: poll ``lookup`` until it answers, the deadline passes or ``cancelled()``."""
 
@@ -140,11 +162,7 @@ class Tf2Transforms(_Waitable):
 
     def _get(self, target: str, source: str) -> np.ndarray:
         ts = self.buffer.lookup_transform(frame_name(target), frame_name(source), self._time)
-        t, q = transform_to_parts(ts.transform)
-        T = np.eye(4)
-        T[:3, :3] = quat_to_matrix(np.asarray(q, dtype=float))[0]
-        T[:3, 3] = t
-        return T
+        return transform_to_matrix(ts.transform)
 
     def lookup(self, target: str, source: str) -> Optional[np.ndarray]:
         try:
@@ -182,14 +200,6 @@ class TfBroadcaster:
         ns = messages.stamp_to_ns(stamp)
         if self._pub is None or ns <= self.last_stamp_ns:
             return False
-        msg = TFMessage()
-        for parent, child, T in transforms:
-            ts = TransformStamped()
-            ts.header.stamp = stamp
-            ts.header.frame_id = parent
-            ts.child_frame_id = child
-            fill_transform(T, ts.transform)
-            msg.transforms.append(ts)
-        self._pub.publish(msg)
+        self._pub.publish(tf_message(transforms, stamp))
         self.last_stamp_ns = ns
         return True
