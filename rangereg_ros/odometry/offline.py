@@ -192,22 +192,25 @@ class MapCollector:
     """
     Keep a thinned copy of every aligned scan in the odom frame (for a top-view plot).
 
-    At most ``max_points`` points in all: each scan keeps ``max_points / expected`` evenly
-    spaced points, the expectation doubling (and the kept points halving) when exceeded.
+    Each scan keeps about ``per_scan`` evenly spaced points; whenever the kept points exceed
+    ``max_points``, every scan's share is halved (and so is ``per_scan`` from then on).
     """
 
     def __init__(self, max_points: int = 200_000, per_scan: int = 400) -> None:
         self.max_points, self.per_scan = max_points, per_scan
         self.points: List[np.ndarray] = []
         self.wheel: List[np.ndarray] = []
+        self._kept = 0
 
     def __call__(self, scan: InputScan, res: ScanResult) -> None:
         pts = res.points[::max(1, res.points.shape[0] // self.per_scan)]
         self.points.append(transform_points(res.T_odom_sensor, pts).astype(np.float32))
+        self._kept += pts.shape[0]
         if scan.odom is not None:
             self.wheel.append(scan.odom)
-        if sum(len(p) for p in self.points) > self.max_points:
+        if self._kept > self.max_points:
             self.points = [p[::2] for p in self.points]
+            self._kept = sum(p.shape[0] for p in self.points)
             self.per_scan = max(10, self.per_scan // 2)
 
     def cloud(self) -> np.ndarray:
