@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-import signal
 import subprocess
 import sys
 import time
@@ -17,6 +16,7 @@ import pytest
 from rangereg_ros import messages
 from rangereg_ros.core.geometry import invert
 from rangereg_ros.core.io import write_ply
+from rangereg_ros.ros.demo import stop_node
 from rangereg_ros.ros.tf_io import STATIC_QOS, tf_message, transform_to_matrix
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
@@ -114,13 +114,7 @@ def test_executable_tracks_the_outdoor_pair_across_processes(installed, tmp_path
         executor.shutdown()
         node.destroy_node()
         rclpy.shutdown(context=ctx)
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-        try:
-            rc = proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            rc = proc.wait()
+        rc = stop_node(proc, timeout=20)
         log.seek(0)
         output = log.read()
         log.close()
@@ -209,13 +203,7 @@ class Feeder:
         self.executor.shutdown()
         self.node.destroy_node()
         rclpy.shutdown(context=self.ctx)
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-        try:
-            rc = self.proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            rc = self.proc.wait()
+        rc = stop_node(self.proc, timeout=20)
         self.log.seek(0)
         out = self.log.read()
         self.log.close()

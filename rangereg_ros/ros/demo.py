@@ -120,14 +120,15 @@ def start_node(params: List[str], env: dict, log_path: Path) -> subprocess.Popen
     return subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
 
 
-def stop_node(proc: subprocess.Popen) -> None:
+def stop_node(proc: subprocess.Popen, timeout: float = 10.0) -> int:
+    """Stop a node process as Ctrl-C does (SIGINT, then kill after ``timeout``); its status."""
     if proc.poll() is None:
         proc.send_signal(signal.SIGINT)
         try:
-            proc.wait(timeout=10)
+            return proc.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
             proc.kill()
-            proc.wait()
+    return proc.wait()
 
 
 def play_into_node(bag: Path, node_params: List[str], workdir: Path, rate: float,
