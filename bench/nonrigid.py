@@ -6,15 +6,18 @@ Cases (Laskov & Kambhamettu, PAMI 2003, sec. 6 style experiments):
       five magnitudes each;
   (c) real nonrigid pairs ``face-x/face-y`` and ``bunny-x/bunny-y`` (row i <-> row i),
       rigidly pre-aligned once by the core ICP (robust preset, from the centroid offset),
-      the same input for every method.
-In every case the before- and after-surfaces are sampled independently (disjoint random
-subsets or independent samples); the error of a before point is ``|x + v(x) - gt(x)|``.
+      the same input for every method;
+  (d) curve: the 2-D fish pair ``fish_source/fish_target`` (91 x 2, row i <-> row i).
+In cases (a)-(c) the before- and after-surfaces are sampled independently (disjoint random
+subsets or independent samples); the fish is the same 91 samples, moved. The error of a
+before point is ``|x + v(x) - gt(x)|``.
 All methods run in this process on the same data with one BLAS thread each. ``none`` is
 the error of no motion at all (the before points themselves), a reference floor-or-ceiling:
 on the face cases most of the surface does not move.
 
 Run:  .venv-bench/bin/python bench/nonrigid.py [--quick] [--points N] [--png FILE]
-      [--cases bending,smile,open_mouth,real] [--methods full,small_def,pycpd,none]
+      [--cases bending,smile,open_mouth,real,curve] [--methods full,small_def,pycpd,none]
+      [--set KEY=VALUE ...] (motion parameters of our two methods)
 (``make bench-venv`` installs the pycpd peer.)
 """
 
@@ -102,9 +105,13 @@ def open_mouth(p, deg, zm):
 # ``--bunny-no-prior`` adds a row with both priors against stretching off: the isometric
 # dilation prior (dilation_weight=0) and the penalty on tangential sliding of the finer
 # levels (tangential_weight=0), since a stretching surface does slide along itself.
+OVERRIDES = {}
+
+
 def run_ours(method):
     def fit(before, after, **options):
-        return NonrigidMotion(method=method, **options).fit(before, after).result_.moved
+        return NonrigidMotion(method=method, **{**OVERRIDES, **options}).fit(
+            before, after).result_.moved
     return fit
 
 
@@ -171,6 +178,10 @@ def cases(args):
         print(f'# {name}: rigid pre-alignment by the core ICP {time.perf_counter() - t0:.2f} s',
               flush=True)
         yield 'real', f'{name} x->y', b @ T[:3, :3].T + T[:3, 3], a, y[ib]
+    # (d) the 2-D fish curve pair (91 points, row i <-> row i, the same samples moved):
+    # the field is 2-D, each point's frame its tangent and normal.
+    yield 'curve', 'fish 2-D', np.loadtxt(DATA / 'fish_source.txt'), \
+        np.loadtxt(DATA / 'fish_target.txt'), np.loadtxt(DATA / 'fish_target.txt')
 
 
 def main(argv=None):
@@ -182,18 +193,26 @@ def main(argv=None):
     ap.add_argument('--bunny-no-prior', action='store_true',
                     help='also run the full method on the bunny with dilation_weight=0 and '
                     'tangential_weight=0')
-    ap.add_argument('--cases', default='bending,smile,open_mouth,real',
+    ap.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
+                    help='motion parameter for full and small_def (repeatable)')
+    ap.add_argument('--labels', default='',
+                    help='comma-separated substrings: only cases whose label has one')
+    ap.add_argument('--cases', default='bending,smile,open_mouth,real,curve',
                     help='comma-separated subset of the cases')
     ap.add_argument('--methods', default='full,small_def,pycpd,none')
     args = ap.parse_args(argv)
     use = [m for m in METHODS if m[0] in args.methods.split(',')]
+    for kv in args.set:
+        k, _, v = kv.partition('=')
+        OVERRIDES[k] = v
     rows = []
     hdr = (f'{"case":<11} {"deformation":<12} {"gt max":>8} {"method":<10} {"mean err":>9} '
            f'{"max err":>9} {"mean/size":>9} {"max/size":>9} {"time s":>7} {"peak MiB":>8}')
     print(hdr)
     print('-' * len(hdr))
     for case, label, before, after, gt in cases(args):
-        if case not in args.cases.split(','):
+        if case not in args.cases.split(',') or (
+                args.labels and not any(t in label for t in args.labels.split(','))):
             continue
         size = float(np.linalg.norm(before.max(axis=0) - before.min(axis=0)))
         gt_max = float(np.linalg.norm(gt - before, axis=1).max())

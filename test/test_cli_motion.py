@@ -85,9 +85,28 @@ def test_cli_motion_missing_file(pair, capsys):
     assert 'nope.txt' in capsys.readouterr().err
 
 
-def test_cli_motion_refuses_2d_curves(capsys):
-    # the shared fish pair is N x 2: zero-padded it used to give a field of 1e-17 m, exit 0
+def test_cli_motion_2d_curves(tmp_path, capsys):
+    # the shared fish pair is N x 2 (row i <-> row i): a 2-D field in the curve's tangent /
+    # normal frames. No motion errs by 0.49 and pycpd by 0.038 (bench/nonrigid.py); zero-
+    # padded to a flat "surface" it used to report a 1e-17 m field and exit 0.
     fish = DATA_DIR / 'cpd_nonrigid_probreg'
-    assert main(['motion', str(fish / 'fish_source.txt'), str(fish / 'fish_target.txt')]) == 2
+    src, dst = fish / 'fish_source.txt', fish / 'fish_target.txt'
+    rc = main(['motion', str(src), str(dst), '--correspondence', 'rows', '--json', '--quiet',
+               '--out', str(tmp_path / 'fish.ply'), '--plot', str(tmp_path / 'fish.png')])
+    assert rc == 0
+    s = json.loads(capsys.readouterr().out)
+    none = np.linalg.norm(np.loadtxt(src) - np.loadtxt(dst), axis=1).mean()
+    assert none > 0.45
+    assert s['correspondence']['mean_error'] < 0.02, s['correspondence']
+    assert s['mean_displacement'] > 0.4
+    cloud = read_cloud(tmp_path / 'fish.ply')
+    np.testing.assert_allclose(cloud.points[:, :2], np.loadtxt(src), atol=1e-5)
+    assert (tmp_path / 'fish.png').stat().st_size > 1000
+
+
+def test_cli_motion_refuses_mixed_dimensions(pair, capsys):
+    d, _, _ = pair
+    fish = DATA_DIR / 'cpd_nonrigid_probreg' / 'fish_source.txt'
+    assert main(['motion', str(d / 'before.txt'), str(fish)]) == 2
     err = capsys.readouterr().err
-    assert '2-D points (a curve)' in err and err.count('\n') == 1
+    assert 'is 3-D' in err and 'is 2-D' in err and err.count('\n') == 1

@@ -22,8 +22,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
         description='Estimate one Gaussian-RBF motion field taking the BEFORE surface onto '
         'the AFTER surface (Laskov & Kambhamettu 2003): per-point displacement, modulus of '
         'dilation, divergence and residuals. The surfaces may be sampled independently.')
-    p.add_argument('before', help='before-motion surface (PLY, PCD, XYZ/CSV/TXT, ...)')
-    p.add_argument('after', help='after-motion surface')
+    p.add_argument('before', help='before-motion surface (PLY, PCD, XYZ/CSV/TXT, ...) or 2-D '
+                   'curve (two columns: the field is then 2-D)')
+    p.add_argument('after', help='after-motion surface or curve')
     p.add_argument('--config', metavar='YAML', default=None,
                    help='YAML with motion parameters (top level, a "motion:" section or '
                    'ros__parameters)')
@@ -88,7 +89,7 @@ def _write(path: str, result, points: Optional[np.ndarray] = None) -> None:
     extra['normal_residual'] = result.normal_residual
     pts = result.points if points is None else points
     if ext == '.ply':
-        write_ply(path, pts, fields=extra)
+        write_ply(path, _pad3(pts), fields=extra)
     elif ext == '.npz':
         np.savez_compressed(
             path, points=pts, displacement=result.displacement, matched=result.matched,
@@ -106,6 +107,23 @@ def _plot(path: str, result) -> None:
     p, d = result.points, result.displacement
     mag = result.magnitude
     step = max(1, p.shape[0] // 1500)
+    if p.shape[1] == 2:
+        fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11, 5))
+        ax.plot(p[:, 0], p[:, 1], '.', color='0.6', ms=3, label='before')
+        ax.plot(*result.moved.T, '.', color='C1', ms=3, label='moved')
+        ax.quiver(p[::step, 0], p[::step, 1], d[::step, 0], d[::step, 1], mag[::step],
+                  angles='xy', scale_units='xy', scale=1.0, width=0.003)
+        ax.set_title('displacement')
+        ax.set_aspect('equal')
+        ax.legend()
+        sc2 = ax2.scatter(p[:, 0], p[:, 1], c=result.dilation, s=12, cmap='coolwarm')
+        ax2.set_title('modulus of dilation (length ratio)')
+        ax2.set_aspect('equal')
+        fig.colorbar(sc2, ax=ax2, shrink=0.7)
+        fig.tight_layout()
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        return
     fig = plt.figure(figsize=(11, 5))
     ax = fig.add_subplot(1, 2, 1, projection='3d')
     sc = ax.scatter(p[:, 0], p[:, 1], p[:, 2], c=mag, s=2, cmap='viridis')
@@ -123,14 +141,15 @@ def _plot(path: str, result) -> None:
     plt.close(fig)
 
 
-def _surface(path: str):
-    """Read the points of a surface file; 2-D data (a curve, N x 2) is refused, not padded."""
+def _surface(path: str) -> np.ndarray:
+    """Read a surface (N x 3) or a 2-D curve (N x 2: the field is then 2-D)."""
     cloud = read_cloud(path)
-    if cloud.dim == 2:
-        raise CliError(f'{path} holds 2-D points (a curve): the motion field needs a surface '
-                       '(each point\'s principal frame and normal are 3-D); curves are not '
-                       'supported yet')
-    return cloud.points
+    return cloud.points[:, :2] if cloud.dim == 2 else cloud.points
+
+
+def _pad3(p: np.ndarray) -> np.ndarray:
+    """Return 3-D points for files: a curve's points get z = 0."""
+    return p if p.shape[1] == 3 else np.c_[p, np.zeros(p.shape[0])]
 
 
 def run(args) -> int:
@@ -142,6 +161,9 @@ def run(args) -> int:
     if args.out and Path(args.out).suffix.lower() not in ('.ply', '.npz'):
         raise CliError(f'--out {args.out}: unknown extension; use .ply or .npz')
     before, after = _surface(args.before), _surface(args.after)
+    if before.shape[1] != after.shape[1]:
+        raise CliError(f'{args.before} is {before.shape[1]}-D and {args.after} is '
+                       f'{after.shape[1]}-D: give two surfaces or two curves')
     pairs = (_ground_truth(args.correspondence, before.shape[0], after.shape[0])
              if args.correspondence else None)
 

@@ -58,9 +58,29 @@ Gauss-Newton at every iteration). ``method='small_deformation'`` uses their firs
 forms, the small-deformation approximation of Kambhamettu & Goldgof (1994):
 ``n' ~ n - (n.J r1) r1 - (n.J r2) r2`` and ``delta ~ 1 + div``.
 
+Large deformations (:mod:`.nonrigid_soft`). Where the surfaces lie farther apart than a few
+sample spacings (``soft_gap``) closest points are wrong, and from no motion the levels can
+settle in a squeezed local minimum (a 180-degree roll). A coarse stage then fits a wide
+field by soft assignments with an annealed variance (EM-ICP, Granger & Pennec 2002; the
+deterministic annealing of TPS-RPM, Chui & Rangarajan 2003; the E-step, outlier term and
+motion coherence of CPD, Myronenko & Song 2010), and the fine levels are run from it as
+well as from no motion: estimate, warp, re-estimate with narrower RBFs. The soft start is
+kept where the start from no motion clearly failed to reach the after-surface (its
+symmetric point-to-plane distance is over ``1/soft_preference`` times larger) or where the
+surface stretches. The coarse field also decides the priors (``dilation_target='auto'``):
+when its median modulus of dilation differs from 1 by more than ``stretch_threshold`` the
+surface stretches, the isometric prior is replaced by the coarse field's own dilation and
+the tangential penalty is off. When the soft assignment converges far below the sample
+spacing (``exact_factor``: the two sets are the same samples, moved, as the 2-D fish) its
+field is the answer and the closest-point levels are skipped.
+
+Curves. Point sets of shape (N, 2) are curves: the field is 2-D, each point's frame is its
+tangent ``t`` and normal ``n`` (``r1 = t``; ``r2`` and ``k2`` are zero in the results), the
+modulus of dilation is the length ratio ``|t + J t|`` and the divergence ``t.J t``.
+
 Memory is O((N + M) K) for N points and K basis functions: centres are a subset, matching
 uses k-d trees and every per-point quantity is evaluated in chunks; the least-squares system
-is (3K x 3K).
+is (3K x 3K). The coarse stage holds (soft_points x soft_points) assignments.
 """
 
 from __future__ import annotations
@@ -76,13 +96,14 @@ from scipy.spatial import cKDTree
 
 from .config import ParamSpec, replace_section, section_dict, section_specs
 from .icp import register
+from .nonrigid_soft import (dilation_gradients, local_frames, moved_normals,
+                            soft_assignment_field)
 from .registry import check_range
 from .solvers import closed_form_solve
-from .surface import principal_frames
 from .types import ConfigError, FloatArray, IntArray, Points, RegistrationError
 
 _METHODS = ('full', 'small_deformation')
-_DILATION_TARGETS = ('isometric', 'curvature')
+_DILATION_TARGETS = ('auto', 'isometric', 'curvature')
 _CHUNK = 4096
 
 
@@ -148,13 +169,52 @@ class MotionConfig:
                'target it keeps large bends out of the squeezed local minimum and damps '
                'tangential drift, but biases surfaces that do stretch: set 0 for those',
         'range': (0.0, None)})
-    dilation_target: str = field(default='isometric', metadata={
-        'doc': 'observed dilation: isometric (1 everywhere: a prior for surfaces that bend '
+    dilation_target: str = field(default='auto', metadata={
+        'doc': 'observed dilation: auto (isometric unless the coarse soft-assignment field '
+               'stretches by more than stretch_threshold; then its own dilation is the prior '
+               'and the tangential penalty is off), '
+               'isometric (1 everywhere: a prior for surfaces that bend '
                'without stretching, as paper, skin over short times; the point terms still '
                'win where the data demand a stretch; not used with given correspondences, '
                'which fix the stretch themselves) or curvature (K/K\' where both are '
                'reliable, no term elsewhere; noisy on real scans)',
         'choices': _DILATION_TARGETS})
+    stretch_threshold: float = field(default=0.08, metadata={
+        'doc': 'dilation_target=auto: |median dilation - 1| of the coarse field above which '
+               'the surface is taken to stretch', 'range': (0.0, None)})
+    soft_stage: bool = field(default=True, metadata={
+        'doc': 'coarse stage before the fine levels: a wide field fitted by soft assignments '
+               'with an annealed variance (EM-ICP / CPD), for large bends and stretches '
+               '(found correspondences only)'})
+    soft_gap: float = field(default=2.0, metadata={
+        'doc': 'the coarse stage runs when the RMS closest-point gap between the surfaces '
+               'exceeds this many sample spacings (nearer surfaces: closest points are right)',
+        'range': (0.0, None)})
+    soft_preference: float = field(default=0.25, metadata={
+        'doc': 'keep the coarse start when its final symmetric point-to-plane distance is '
+               'below this fraction of that of the start from no motion', 'range': (0.0, 1.0)})
+    soft_points: int = field(default=1000, metadata={
+        'doc': 'points per surface in the coarse soft-assignment stage (random subset)',
+        'range': (20, 20000)})
+    soft_centres: int = field(default=60, metadata={
+        'doc': 'RBF centres of the coarse stage', 'range': (4, 2000)})
+    soft_beta: float = field(default=2.0, metadata={
+        'doc': 'RBF width of the coarse stage in units of the RMS radius of the before-surface',
+        'range': (0.01, 100.0)})
+    soft_smoothness: float = field(default=0.1, metadata={
+        'doc': 'motion coherence weight of the coarse stage (CPD lambda)',
+        'range': (0.0, None)})
+    soft_outlier: float = field(default=0.05, metadata={
+        'doc': 'uniform outlier weight of the coarse stage (CPD w)', 'range': (0.0, 0.99)})
+    soft_iterations: int = field(default=80, metadata={
+        'doc': 'EM iterations of the coarse stage', 'range': (1, 1000)})
+    exact_factor: float = field(default=0.2, metadata={
+        'doc': 'skip the fine levels when the coarse stage\'s final sigma is below this '
+               'fraction of the sample spacing (the two sets are the same samples, moved)',
+        'range': (0.0, 1.0)})
+    curve_neighbors: int = field(default=7, metadata={
+        'doc': 'neighbours of the parabola fits of a 2-D curve (tangent, normal, curvature)',
+        'range': (3, 50)})
     curvature_threshold: float = field(default=0.5, metadata={
         'doc': '|K| (in units of 1/size^2) above which curvature gives the dilation',
         'range': (0.0, None)})
@@ -231,7 +291,8 @@ class MotionResult:
     closest after-surface point to the moved point and ``matched_index`` its row;
     ``residual`` the distance of the moved point to the after-surface along the matched
     point's normal [m]; ``normals``/``r1``/``r2``/``k1``/``k2`` the principal frame and
-    curvatures of the before-surface; ``dilation`` the modulus of dilation (area ratio,
+    curvatures of the before-surface (a 2-D curve: normal, tangent, zeros, curvature,
+    zeros); ``dilation`` the modulus of dilation (area ratio, a curve's length ratio,
     1 = no stretch); ``divergence`` the surface divergence of the motion (``dilation - 1``
     to first order); ``normal_residual`` the angle [rad] between the normal predicted by
     the motion gradient and the after-surface normal at the matched point.
@@ -291,9 +352,15 @@ class MotionResult:
     def fields(self) -> Dict[str, FloatArray]:
         """Per-point arrays x, y, z, dx, dy, dz, magnitude, dilation, divergence."""
         p, d = self.points, self.displacement
-        return {'x': p[:, 0], 'y': p[:, 1], 'z': p[:, 2],
-                'dx': d[:, 0], 'dy': d[:, 1], 'dz': d[:, 2], 'magnitude': self.magnitude,
-                'dilation': self.dilation, 'divergence': self.divergence}
+        out = {'x': p[:, 0], 'y': p[:, 1]}
+        if p.shape[1] == 3:
+            out['z'] = p[:, 2]
+        out.update({'dx': d[:, 0], 'dy': d[:, 1]})
+        if p.shape[1] == 3:
+            out['dz'] = d[:, 2]
+        out.update({'magnitude': self.magnitude, 'dilation': self.dilation,
+                    'divergence': self.divergence})
+        return out
 
 
 ProgressCallback = Callable[[Dict[str, Any]], None]
@@ -382,27 +449,29 @@ class NonrigidMotion:
 
         Parameters
         ----------
-        before, after : (N, 3), (M, 3) arrays
-            The surfaces [m]; they may be sampled independently.
+        before, after : (N, D), (M, D) arrays
+            The surfaces (D = 3) or curves (D = 2) [m]; they may be sampled independently.
         correspondences : (K, 2) int array, 'rows' or None
             Known pairs (before row, after row); ``'rows'`` pairs row i with row i. With
-            none, correspondences are found and refined by closest points (both ways).
+            none, correspondences are found: soft assignments first (coarse stage), then
+            closest points both ways (fine levels).
 
         """
         t0 = time.perf_counter()
         cfg = self._config()
-        before = _check_surface(before, 'before', cfg.k_neighbors)
-        after = _check_surface(after, 'after', cfg.k_neighbors)
+        before, after = _check_surfaces(before, after, cfg.k_neighbors)
+        dim = before.shape[1]
         pairs = _check_pairs(correspondences, before.shape[0], after.shape[0])
         rng = np.random.default_rng(cfg.seed)
         self.config_ = cfg
+        self.dim_ = dim
 
         # Rigid pre-alignment (core ICP), then everything in a normalised frame.
-        T = np.eye(4)
+        T = np.eye(dim + 1)
         if cfg.prealign:
             T = _prealign(before, after, pairs)
         self.T_after_before_ = T
-        aligned = before @ T[:3, :3].T + T[:3, 3]
+        aligned = before @ T[:dim, :dim].T + T[:dim, dim]
         mu = aligned.mean(axis=0)
         scale = float(np.sqrt(np.mean(np.sum((aligned - mu) ** 2, axis=1))))
         if not scale > 0:
@@ -416,16 +485,17 @@ class NonrigidMotion:
         nb, na = bn.shape[0], an.shape[0]
         fit_b = _subset(rng, nb, cfg.max_fit_points)
         fit_a = _subset(rng, na, cfg.max_fit_points)
-        a_normals = np.full((na, 3), np.nan)
+        a_normals = np.full((na, dim), np.nan)
         a_gauss = np.full(na, np.nan)
 
         def after_frames(idx: IntArray) -> Tuple[FloatArray, FloatArray]:
-            """After-surface normals and Gaussian curvatures, computed once per row."""
+            """After-surface normals and intrinsic curvatures, computed once per row."""
             need = np.unique(idx[np.isnan(a_gauss[idx])])
             if need.size:
-                fr = principal_frames(an, cfg.k_neighbors, query=need, tree=a_tree)
+                fr = local_frames(an, cfg.k_neighbors, query=need, tree=a_tree,
+                                  curve_k=cfg.curve_neighbors)
                 a_normals[need] = fr.normals
-                a_gauss[need] = fr.gaussian_curvature
+                a_gauss[need] = fr.gauss
             return a_normals[idx], a_gauss[idx]
 
         order = _farthest_points(bn, cfg.max_centres, rng)
@@ -436,133 +506,197 @@ class NonrigidMotion:
         if pairs is not None:
             pairs_fit = pairs[_subset(rng, pairs.shape[0], cfg.max_fit_points)]
             fit_b = pairs_fit[:, 0]
-        fb = principal_frames(bn, cfg.k_neighbors, query=fit_b, tree=b_tree)
+        fb = local_frames(bn, cfg.k_neighbors, query=fit_b, tree=b_tree,
+                          curve_k=cfg.curve_neighbors)
+        tans = fb.tangents
         pb = bn[fit_b]
-        kb = fb.k1 * fb.k2
+        kb = fb.gauss
         # Surface area per sample (squared distance to the k-th neighbour), of the after
-        # surface and of the before fit points.
+        # surface and of the before fit points (a curve: length, the distance itself).
         kk = min(max(cfg.soft_neighbors, 2), 64)
-        da = a_tree.query(an, k=kk + 1)[0]
+        da = a_tree.query(an, k=min(kk + 1, na))[0]
         db = cKDTree(pb).query(pb, k=min(kk + 1, pb.shape[0]))[0]
-        a_area, b_area = da[:, -1] ** 2, db[:, -1] ** 2
+        a_area, b_area = da[:, -1] ** (dim - 1), db[:, -1] ** (dim - 1)
         a_floor = cfg.soft_width ** 2 * float(np.mean(da[:, 1] ** 2))
         b_floor = cfg.soft_width ** 2 * float(np.mean(db[:, 1] ** 2))
-        # Motion of the levels fitted so far (displacement and its derivatives along r1, r2).
-        fixed = [np.zeros_like(pb), np.zeros_like(pb), np.zeros_like(pb)]
-
-        history = []
-        converged = False
-        self._levels = []
         n_iter = cfg.iterations if pairs is None else min(cfg.iterations, 10)
-        per_level = max(1, -(-n_iter // len(levels)))
-        anneal = -(-cfg.anneal_iterations // len(levels))
-        total = 0
-        for li, (m, sn) in enumerate(levels):
-            cn = bn[order[:m]]
-            affine = cfg.affine and li == 0
-            K = m + (4 if affine else 0)
-            theta = np.zeros((K, 3))
-            Bb, (G1, G2) = self._basis(pb, cn, sn, affine, (fb.r1, fb.r2))
-            Gcc = np.exp(-np.sum((cn[:, None, :] - cn[None, :, :]) ** 2, axis=2)
-                         * (0.5 / sn ** 2))
-            prev = pb + fixed[0]
-            level_converged = False
-            # Point-to-point decays over the levels only for found correspondences: given
-            # pairs carry real tangential information.
-            frac = li / (len(levels) - 1) if len(levels) > 1 and pairs is None else 0.0
-            w_pt = cfg.point_weight * (cfg.point_weight_final / max(cfg.point_weight, 1e-12)
-                                       ) ** frac if cfg.point_weight > 0 else 0.0
-            for it in range(per_level):
-                lam = _annealed(cfg, it, anneal)
-                moved = pb + fixed[0] + Bb @ theta
-                # -- correspondences
-                if pairs is None:
-                    d, qi = a_tree.query(moved)
-                else:
-                    qi = pairs_fit[:, 1]
-                    d = np.linalg.norm(moved - an[qi], axis=1)
-                keep = d <= cfg.outlier_factor * max(float(np.median(d)), 1e-12) + 1e-12
-                if pairs is not None:
-                    keep[:] = True
-                if keep.sum() < 4:
-                    raise RegistrationError(f'only {int(keep.sum())} correspondences left; '
-                                            'the surfaces do not overlap')
-                n_after, k_after = after_frames(qi)
-                q = an[qi] if pairs is not None else _soft_target(
-                    a_tree, an, moved, d, cfg.soft_neighbors, a_area, a_floor)
-                H = np.zeros((3 * K, 3 * K))
-                rhs = np.zeros(3 * K)
-                wk = keep / keep.sum()
-                base = pb + fixed[0]
-                # Closeness of corresponding points (forward).
-                _add_point_to_point(H, rhs, Bb, q - base, w_pt * wk)
-                _add_kron(H, rhs, [(Bb, n_after)], np.einsum('ni,ni->n', n_after, q - base),
-                          cfg.plane_weight * wk)
-                J1, J2 = fixed[1] + G1 @ theta, fixed[2] + G2 @ theta
-                # Normal relationship.
-                if cfg.normal_weight > 0:
-                    _add_normal_terms(H, rhs, cfg, G1, G2, fb, fixed, n_after, wk)
-                # Modulus of dilation vs divergence.
-                if cfg.dilation_weight > 0 and (pairs is None
-                                                or cfg.dilation_target != 'isometric'):
-                    delta_obs, wd = _observed_dilation(cfg, kb, k_after, fb, J1, J2, wk)
-                    if wd.any():
-                        _add_dilation_terms(H, rhs, cfg, G1, G2, fb, fixed, theta, J1, J2,
-                                            delta_obs, wd)
-                # Closeness (reverse): after points to the moved before fit points.
-                if cfg.symmetric and pairs is None:
-                    m_tree = cKDTree(moved)
-                    qa = an[fit_a]
-                    dr, bi = m_tree.query(qa)
-                    if cfg.soft_neighbors > 1:
-                        # reverse soft target: the moved before fit points near each after point
-                        qa = qa + (moved[bi] - _soft_target(
-                            m_tree, moved, qa, dr, cfg.soft_neighbors, b_area, b_floor))
-                    keep_r = dr <= cfg.outlier_factor * max(float(np.median(dr)), 1e-12) + 1e-12
-                    wr = keep_r / max(keep_r.sum(), 1)
-                    n_a, _ = after_frames(fit_a)
-                    Br = Bb[bi]
-                    _add_point_to_point(H, rhs, Br, qa - base[bi], w_pt * wr)
-                    _add_kron(H, rhs, [(Br, n_a)], np.einsum('ni,ni->n', n_a, qa - base[bi]),
-                              cfg.plane_weight * wr)
-                # Tangential sliding of this level's increment (found correspondences only:
-                # given pairs do constrain the tangential motion).
-                if cfg.tangential_weight > 0 and li >= cfg.tangential_levels and pairs is None:
-                    _add_kron(H, rhs, [(Bb, fb.r1)], np.zeros(Bb.shape[0]),
-                              cfg.tangential_weight * wk)
-                    _add_kron(H, rhs, [(Bb, fb.r2)], np.zeros(Bb.shape[0]),
-                              cfg.tangential_weight * wk)
-                # Smoothness (RKHS norm of this level's weights) and a tiny ridge.
-                H4 = H.reshape(K, 3, K, 3)
-                for a in range(3):
-                    H4[:m, a, :m, a] += lam * Gcc
-                H[np.diag_indices_from(H)] += 1e-9 * (1.0 + np.abs(np.diag(H)).max())
-                try:
-                    sol = linalg.solve(H, rhs, assume_a='pos')
-                except (linalg.LinAlgError, ValueError):
-                    sol = linalg.lstsq(H, rhs)[0]
-                theta = sol.reshape(K, 3)
-                moved_new = pb + fixed[0] + Bb @ theta
-                step = float(np.max(np.linalg.norm(moved_new - prev, axis=1)))
-                prev = moved_new
-                rms = float(np.sqrt(np.mean(d[keep] ** 2)))
-                total += 1
-                info = {'iteration': total, 'iterations': per_level * len(levels),
-                        'level': li + 1, 'levels': len(levels), 'sigma': sn * scale,
-                        'rms': rms * scale, 'smoothness': lam, 'moved': step * scale,
-                        'inliers': int(keep.sum()), 'elapsed_s': time.perf_counter() - t0}
-                history.append(info)
-                if self.callback is not None:
-                    self.callback(dict(info))
-                if it >= anneal and step < cfg.tolerance:
-                    level_converged = True
-                    break
-            self._levels.append((cn, sn, affine, theta))
-            fixed = [fixed[0] + Bb @ theta, fixed[1] + G1 @ theta, fixed[2] + G2 @ theta]
-            converged = level_converged
+
+        def fine(init_levels, fixed, dil_weight, tan_weight, delta_prior, start):
+            """Fine levels from ``init_levels`` (closest points, both ways)."""
+            out_levels = list(init_levels)
+            converged = False
+            per_level = max(1, -(-n_iter // max(len(levels), 1)))
+            anneal = -(-cfg.anneal_iterations // max(len(levels), 1))
+            total = 0
+            hist: List[Dict[str, Any]] = []
+            for li, (m, sn) in enumerate(levels):
+                cn = bn[order[:m]]
+                affine = cfg.affine and li == 0
+                K = m + ((dim + 1) if affine else 0)
+                theta = np.zeros((K, dim))
+                Bb, Gs = self._basis(pb, cn, sn, affine, tans)
+                Gcc = np.exp(-np.sum((cn[:, None, :] - cn[None, :, :]) ** 2, axis=2)
+                             * (0.5 / sn ** 2))
+                prev = pb + fixed[0]
+                level_converged = False
+                # Point-to-point decays over the levels only for found correspondences: given
+                # pairs carry real tangential information.
+                frac = li / (len(levels) - 1) if len(levels) > 1 and pairs is None else 0.0
+                w_pt = cfg.point_weight * (cfg.point_weight_final / max(cfg.point_weight, 1e-12)
+                                           ) ** frac if cfg.point_weight > 0 else 0.0
+                for it in range(per_level):
+                    lam = _annealed(cfg, it, anneal)
+                    moved = pb + fixed[0] + Bb @ theta
+                    # -- correspondences
+                    if pairs is None:
+                        d, qi = a_tree.query(moved)
+                    else:
+                        qi = pairs_fit[:, 1]
+                        d = np.linalg.norm(moved - an[qi], axis=1)
+                    keep = d <= cfg.outlier_factor * max(float(np.median(d)), 1e-12) + 1e-12
+                    if pairs is not None:
+                        keep[:] = True
+                    if keep.sum() < 4:
+                        raise RegistrationError(f'only {int(keep.sum())} correspondences left; '
+                                                'the surfaces do not overlap')
+                    n_after, k_after = after_frames(qi)
+                    q = an[qi] if pairs is not None else _soft_target(
+                        a_tree, an, moved, d, cfg.soft_neighbors, a_area, a_floor)
+                    H = np.zeros((dim * K, dim * K))
+                    rhs = np.zeros(dim * K)
+                    wk = keep / keep.sum()
+                    base = pb + fixed[0]
+                    # Closeness of corresponding points (forward).
+                    _add_point_to_point(H, rhs, Bb, q - base, w_pt * wk)
+                    _add_kron(H, rhs, [(Bb, n_after)], np.einsum('ni,ni->n', n_after, q - base),
+                              cfg.plane_weight * wk)
+                    Js = [f + G @ theta for f, G in zip(fixed[1:], Gs)]
+                    # Normal relationship.
+                    if cfg.normal_weight > 0:
+                        _add_normal_terms(H, rhs, cfg, Gs, fb, fixed, n_after, wk)
+                    # Modulus of dilation vs divergence.
+                    if dil_weight > 0 and (pairs is None or cfg.dilation_target
+                                           not in ('isometric', 'auto')):
+                        delta_obs, wd = _observed_dilation(cfg, kb, k_after, delta_prior, wk)
+                        if wd.any():
+                            _add_dilation_terms(H, rhs, cfg.method, dil_weight, Gs, fb, fixed,
+                                                theta, Js, delta_obs, wd)
+                    # Closeness (reverse): after points to the moved before fit points.
+                    if cfg.symmetric and pairs is None:
+                        m_tree = cKDTree(moved)
+                        qa = an[fit_a]
+                        dr, bi = m_tree.query(qa)
+                        if cfg.soft_neighbors > 1:
+                            # reverse soft target: the moved before fit points near each
+                            # after point
+                            qa = qa + (moved[bi] - _soft_target(
+                                m_tree, moved, qa, dr, cfg.soft_neighbors, b_area, b_floor))
+                        keep_r = dr <= (cfg.outlier_factor * max(float(np.median(dr)), 1e-12)
+                                        + 1e-12)
+                        wr = keep_r / max(keep_r.sum(), 1)
+                        n_a, _ = after_frames(fit_a)
+                        Br = Bb[bi]
+                        _add_point_to_point(H, rhs, Br, qa - base[bi], w_pt * wr)
+                        _add_kron(H, rhs, [(Br, n_a)], np.einsum('ni,ni->n', n_a, qa - base[bi]),
+                                  cfg.plane_weight * wr)
+                    # Tangential sliding of this level's increment (found correspondences only:
+                    # given pairs do constrain the tangential motion).
+                    if tan_weight > 0 and li >= cfg.tangential_levels and pairs is None:
+                        for r in tans:
+                            _add_kron(H, rhs, [(Bb, r)], np.zeros(Bb.shape[0]), tan_weight * wk)
+                    # Smoothness (RKHS norm of this level's weights) and a tiny ridge.
+                    H4 = H.reshape(K, dim, K, dim)
+                    for a in range(dim):
+                        H4[:m, a, :m, a] += lam * Gcc
+                    H[np.diag_indices_from(H)] += 1e-9 * (1.0 + np.abs(np.diag(H)).max())
+                    try:
+                        sol = linalg.solve(H, rhs, assume_a='pos')
+                    except (linalg.LinAlgError, ValueError):
+                        sol = linalg.lstsq(H, rhs)[0]
+                    theta = sol.reshape(K, dim)
+                    moved_new = pb + fixed[0] + Bb @ theta
+                    step = float(np.max(np.linalg.norm(moved_new - prev, axis=1)))
+                    prev = moved_new
+                    rms = float(np.sqrt(np.mean(d[keep] ** 2)))
+                    total += 1
+                    info = {'iteration': total, 'iterations': per_level * len(levels),
+                            'level': li + 1, 'levels': len(levels), 'sigma': sn * scale,
+                            'rms': rms * scale, 'smoothness': lam, 'moved': step * scale,
+                            'inliers': int(keep.sum()), 'start': start,
+                            'elapsed_s': time.perf_counter() - t0}
+                    hist.append(info)
+                    if self.callback is not None:
+                        self.callback(dict(info))
+                    if it >= anneal and step < cfg.tolerance:
+                        level_converged = True
+                        break
+                out_levels.append((cn, sn, affine, theta))
+                fixed = [fixed[0] + Bb @ theta] + [f + G @ theta for f, G in zip(fixed[1:], Gs)]
+                converged = level_converged
+            return out_levels, fixed, converged, total, hist
+
+        history: List[Dict[str, Any]] = []
+        zero_fixed = [np.zeros_like(pb) for _ in range(1 + len(tans))]
+        self.stretch_ = None
+        self.gap_ = _gap_ratio(pb, an, a_tree, fit_a, da[:, 1])
+        # Starts of the fine levels: no motion and, for surfaces farther apart than a few
+        # sample spacings (closest points are wrong there), a coarse field fitted by soft
+        # assignments with an annealed variance. The start whose result lies closer to the
+        # after-surface (symmetric point-to-plane distance) is kept.
+        starts = []
+        if cfg.soft_stage and pairs is None and self.gap_ > cfg.soft_gap:
+            level, n_soft, s2, spacing = _soft_stage(bn, an, rng, cfg)
+            history.append({'soft_stage': True, 'iterations': n_soft,
+                            'sigma_final': float(np.sqrt(s2)) * scale,
+                            'spacing': spacing * scale, 'elapsed_s': time.perf_counter() - t0})
+            self._levels = [level]
+            disp, ders = self._field_n(pb, tans)
+            soft_fixed = [disp] + list(ders)
+            # Automatic priors: the coarse field says whether the surface stretches. The
+            # median, not each point: the soft field's local dilation is noisy (about +-15 %
+            # on an isometric bend), its median within 3 %.
+            _, d_soft = moved_normals([t + j for t, j in zip(tans, ders)])
+            self.stretch_ = float(abs(np.median(d_soft) - 1.0))
+            dil_w, tan_w, prior = cfg.dilation_weight, cfg.tangential_weight, None
+            if cfg.dilation_target == 'auto' and self.stretch_ > cfg.stretch_threshold:
+                # A stretching surface must not be held isometric (nor its sliding damped):
+                # the coarse field's own dilation is the prior instead.
+                prior, tan_w = np.clip(d_soft, 0.25, 4.0), 0.0
+            if np.sqrt(s2) < cfg.exact_factor * spacing:
+                # The soft assignment converged far below the sample spacing: the after
+                # samples are the moved before samples, one to one, and the closest-point
+                # levels (made for independent samplings) could only add sampling noise.
+                levels = []
+            else:
+                starts.append(('zero', [], zero_fixed, cfg.dilation_weight,
+                               cfg.tangential_weight, None))
+            starts.insert(0, ('soft', [level], soft_fixed, dil_w, tan_w, prior))
+        else:
+            starts.append(('zero', [], zero_fixed, cfg.dilation_weight, cfg.tangential_weight,
+                           None))
+        self.fine_levels_ = len(levels)
+        results = {}
+        for start, init, fixed0, dil_w, tan_w, prior in starts:
+            out = fine(init, fixed0, dil_w, tan_w, prior, start)
+            d_out = (_symmetric_plane_distance(pb, fb, out[1], a_tree, an, fit_a, after_frames)
+                     if len(starts) > 1 else 0.0)
+            history.append({'start': start, 'distance': d_out * scale})
+            results[start] = (d_out, out)
+        # The soft assignment of independent samplings is biased along the surface (the
+        # shrinking of CPD's mixture), so its start is kept only where the fine levels from
+        # no motion clearly failed to reach the after-surface (a squeezed local minimum), or
+        # where the surface stretches (the start from no motion is held isometric).
+        self.start_ = 'zero' if 'zero' in results else 'soft'
+        if 'soft' in results and 'zero' in results and (
+                results['soft'][0] < cfg.soft_preference * results['zero'][0]
+                or (self.stretch_ > cfg.stretch_threshold
+                    and results['soft'][0] < results['zero'][0])):
+            self.start_ = 'soft'
+        self._levels, fixed, converged, total, hist = results[self.start_][1]
+        history.extend(hist)
         self.zero_motion_ = False
         if cfg.zero_motion_check and pairs is None:
-            zero = [np.zeros_like(pb)] * 3
+            zero = [np.zeros_like(pb)] * (1 + len(tans))
             d_fit = _symmetric_plane_distance(pb, fb, fixed, a_tree, an, fit_a, after_frames)
             d_zero = _symmetric_plane_distance(pb, fb, zero, a_tree, an, fit_a, after_frames)
             history.append({'zero_motion_check': True, 'distance_fit': d_fit * scale,
@@ -574,8 +708,8 @@ class NonrigidMotion:
         self.n_iter_ = total
         self.converged_ = converged
         self.history_ = history
-        self.sigma_ = levels[-1][1] * scale
-        self.sigmas_ = np.array([sn * scale for _, sn in levels])
+        self.sigma_ = self._levels[-1][1] * scale
+        self.sigmas_ = np.array([lv[1] * scale for lv in self._levels])
         # All levels' centres and weights [m]; centre j has width sigmas_[level_of_centre_[j]].
         self.centres_ = np.vstack([lv[0] for lv in self._levels]) * scale + mu
         self.weights_ = np.vstack([lv[3][:lv[0].shape[0]] for lv in self._levels]) * scale
@@ -583,39 +717,41 @@ class NonrigidMotion:
             [np.full(lv[0].shape[0], i) for i, lv in enumerate(self._levels)])
         self.affine_ = None
         if cfg.affine:
-            cn0, _, _, theta0 = self._levels[0]
+            lv_aff = next(lv for lv in self._levels if lv[2])
+            cn0, _, _, theta0 = lv_aff
             m0 = cn0.shape[0]
-            A = theta0[m0:m0 + 3].T                # V_aff(xn) = A xn + t
-            t = theta0[m0 + 3] * scale - A @ mu    # in metres, aligned frame
+            A = theta0[m0:m0 + dim].T                # V_aff(xn) = A xn + t
+            t = theta0[m0 + dim] * scale - A @ mu    # in metres, aligned frame
             self.affine_ = (A, t)
         self.result_ = self._evaluate(before, aligned, bn, an, a_tree, cfg, t0)
         return self
 
     def _evaluate(self, before, aligned, bn, an, a_tree, cfg, t0) -> MotionResult:
         """Per-point outputs for every before-point, in chunks."""
-        n = bn.shape[0]
-        frames = principal_frames(bn, cfg.k_neighbors)
-        disp_n, (Jr1, Jr2) = self._field_n(bn, (frames.r1, frames.r2))
-        c = np.cross(frames.r1 + Jr1, frames.r2 + Jr2)
-        dil = np.linalg.norm(c, axis=1)
-        div = np.einsum('ni,ni->n', frames.r1, Jr1) + np.einsum('ni,ni->n', frames.r2, Jr2)
-        pred_n = c / np.maximum(dil, 1e-12)[:, None]
+        n, dim = bn.shape
+        frames = local_frames(bn, cfg.k_neighbors, curve_k=cfg.curve_neighbors)
+        tans = frames.tangents
+        disp_n, Js = self._field_n(bn, tans)
+        pred_n, dil = moved_normals([t + j for t, j in zip(tans, Js)])
+        div = sum(np.einsum('ni,ni->n', t, j) for t, j in zip(tans, Js))
         moved_n = bn + disp_n
         _, qi = a_tree.query(moved_n)
-        n_after = np.empty((n, 3))
+        n_after = np.empty((n, dim))
         for s in range(0, n, _CHUNK * 4):
             idx = qi[s:s + _CHUNK * 4]
             uniq, inv = np.unique(idx, return_inverse=True)
-            fr = principal_frames(an, cfg.k_neighbors, query=uniq, tree=a_tree)
+            fr = local_frames(an, cfg.k_neighbors, query=uniq, tree=a_tree,
+                              curve_k=cfg.curve_neighbors)
             n_after[s:s + _CHUNK * 4] = fr.normals[inv.ravel()]
         resid = np.abs(np.einsum('ni,ni->n', moved_n - an[qi], n_after)) * self._scale
         cosang = np.abs(np.einsum('ni,ni->n', pred_n, n_after))
         moved = moved_n * self._scale + self._mu
-        R = self.T_after_before_[:3, :3]
+        R = self.T_after_before_[:dim, :dim]
+        r2 = tans[1] @ R if dim == 3 else np.zeros_like(before)
         return MotionResult(
             points=before, displacement=moved - before,
             matched=an[qi] * self._scale + self._mu, matched_index=qi, residual=resid,
-            normals=frames.normals @ R, r1=frames.r1 @ R, r2=frames.r2 @ R,
+            normals=frames.normals @ R, r1=tans[0] @ R, r2=r2,
             k1=frames.k1 / self._scale, k2=frames.k2 / self._scale,
             dilation=dil, divergence=div,
             normal_residual=np.arccos(np.clip(cosang, 0.0, 1.0)),
@@ -633,10 +769,11 @@ class NonrigidMotion:
         """Return the displacement [m] at points of the before-frame (after ~ x + v(x))."""
         self._check_fitted()
         x = np.asarray(points, dtype=np.float64)
-        if x.ndim != 2 or x.shape[1] != 3:
-            raise ValueError(f'Expected `points` to have shape (N, 3), got {x.shape}')
+        dim = self.dim_
+        if x.ndim != 2 or x.shape[1] != dim:
+            raise ValueError(f'Expected `points` to have shape (N, {dim}), got {x.shape}')
         T = self.T_after_before_
-        xa = x @ T[:3, :3].T + T[:3, 3]
+        xa = x @ T[:dim, :dim].T + T[:dim, dim]
         return xa + self._field_n((xa - self._mu) / self._scale)[0] * self._scale - x
 
     def transform(self, points) -> Points:
@@ -720,30 +857,60 @@ def _soft_target(tree: cKDTree, pts: FloatArray, x: FloatArray, d1: FloatArray,
     return np.einsum('nk,nki->ni', w, pts[idx])
 
 
+def _soft_stage(bn: FloatArray, an: FloatArray, rng: np.random.Generator,
+                cfg: MotionConfig) -> Tuple[Tuple[FloatArray, float, bool, FloatArray],
+                                            int, float]:
+    """
+    Coarse level by soft assignment (:func:`.nonrigid_soft.soft_assignment_field`).
+
+    Subsets of ``soft_points`` points per surface, ``soft_centres`` farthest-point centres
+    of width ``soft_beta`` (in units of the RMS radius of the before-surface, as CPD's beta
+    on normalised data) and motion coherence ``soft_smoothness`` (CPD's lambda). Returns the
+    level ``(centres, width, affine=False, weights)``, the iterations, the final variance and
+    the mean sample spacing of the after subset.
+    """
+    xs = bn[_subset(rng, bn.shape[0], cfg.soft_points)]
+    ys = an[_subset(rng, an.shape[0], cfg.soft_points)]
+    cn = xs[_farthest_points(xs, cfg.soft_centres, rng)]
+    W, s2, n_it = soft_assignment_field(xs, ys, cn, cfg.soft_beta, cfg.soft_smoothness,
+                                        outlier=cfg.soft_outlier,
+                                        iterations=cfg.soft_iterations)
+    spacing = float(np.mean(cKDTree(ys).query(ys, k=2)[0][:, 1]))
+    return (cn, cfg.soft_beta, False, W), n_it, s2, spacing
+
+
+def _gap_ratio(pb, an, a_tree, fit_a, spacing_a) -> float:
+    """RMS closest-point distance between the surfaces (both ways) in sample spacings."""
+    d1 = a_tree.query(pb)[0]
+    d2 = cKDTree(pb).query(an[fit_a])[0]
+    sp = max(float(np.mean(spacing_a)), 1e-12)
+    return float(np.sqrt(np.mean(np.r_[d1, d2] ** 2))) / sp
+
+
 def _symmetric_plane_distance(pb, fb, fixed, a_tree, an, fit_a, after_frames) -> float:
     """
     Mean symmetric point-to-plane distance of the moved before fit points and the after one.
 
     Forward: moved point to its nearest after point along that point's normal; reverse:
     after fit point to its nearest moved point along the moved normal ``(r1 + J r1) x
-    (r2 + J r2)``. Unlike the closest-point distance it does not reward sliding the samples
-    of one surface onto those of the other (the tangential offset of independent samples).
+    (r2 + J r2)`` (a curve: the moved tangent turned by 90 degrees). Unlike the
+    closest-point distance it does not reward sliding the samples of one surface onto those
+    of the other (the tangential offset of independent samples).
     """
     moved = pb + fixed[0]
     _, qi = a_tree.query(moved)
     n_after, _ = after_frames(qi)
     fwd = np.abs(np.einsum('ni,ni->n', moved - an[qi], n_after))
-    c = np.cross(fb.r1 + fixed[1], fb.r2 + fixed[2])
-    n_moved = c / np.maximum(np.linalg.norm(c, axis=1), 1e-12)[:, None]
+    n_moved, _ = moved_normals([t + j for t, j in zip(fb.tangents, fixed[1:])])
     qa = an[fit_a]
     _, bi = cKDTree(moved).query(qa)
     rev = np.abs(np.einsum('ni,ni->n', qa - moved[bi], n_moved[bi]))
     return float(fwd.mean() + rev.mean())
 
 
-def _observed_dilation(cfg, kb, k_after, fb, J1, J2, wk):
+def _observed_dilation(cfg, kb, k_after, delta_prior, wk):
     """Observed modulus of dilation and the weight of its term at each fit point."""
-    delta_obs = np.ones(kb.shape[0])
+    delta_obs = np.ones(kb.shape[0]) if delta_prior is None else delta_prior
     wd = wk
     if cfg.dilation_target == 'curvature':
         # Homothetic relation K' = K / delta where both curvatures are reliable;
@@ -751,15 +918,16 @@ def _observed_dilation(cfg, kb, k_after, fb, J1, J2, wk):
         ok = ((np.abs(kb) > cfg.curvature_threshold)
               & (np.abs(k_after) > cfg.curvature_threshold)
               & (np.sign(kb) == np.sign(k_after)))
+        delta_obs = np.ones(kb.shape[0])
         delta_obs[ok] = np.clip(kb[ok] / k_after[ok], 0.5, 2.0)
         wd = wk * ok
     return delta_obs, wd
 
 
-def _add_normal_terms(H, rhs, cfg, G1, G2, fb, fixed, n_after, wk) -> None:
+def _add_normal_terms(H, rhs, cfg, Gs, fb, fixed, n_after, wk) -> None:
     """Add the normal relationship of the after-surface normal and the motion gradient."""
     n_obs = n_after.copy()
-    for G, r, Jf in ((G1, fb.r1, fixed[1]), (G2, fb.r2, fixed[2])):
+    for G, r, Jf in zip(Gs, fb.tangents, fixed[1:]):
         if cfg.method == 'full':
             # n'_obs . (r + J r) = 0: sign-invariant, exact for any motion.
             target = -np.einsum('ni,ni->n', n_obs, r + Jf)
@@ -772,59 +940,68 @@ def _add_normal_terms(H, rhs, cfg, G1, G2, fb, fixed, n_after, wk) -> None:
         _add_kron(H, rhs, [(G, m)], target, cfg.normal_weight * wk)
 
 
-def _add_dilation_terms(H, rhs, cfg, G1, G2, fb, fixed, theta, J1, J2, delta_obs, wk) -> None:
+def _add_dilation_terms(H, rhs, method, weight, Gs, fb, fixed, theta, Js, delta_obs,
+                        wk) -> None:
     """Modulus of dilation of the motion against the observed one."""
-    if cfg.method == 'full':
-        # Gauss-Newton on |X'_1 x X'_2| = delta_obs, linearised at the current field.
-        X1, X2 = fb.r1 + J1, fb.r2 + J2
-        c = np.cross(X1, X2)
-        delta0 = np.linalg.norm(c, axis=1)
-        u = c / np.maximum(delta0, 1e-12)[:, None]
-        m1, m2 = np.cross(X2, u), np.cross(u, X1)
-        lin = (np.einsum('ni,ni->n', G1 @ theta, m1) + np.einsum('ni,ni->n', G2 @ theta, m2))
-        _add_kron(H, rhs, [(G1, m1), (G2, m2)], delta_obs - delta0 + lin,
-                  cfg.dilation_weight * wk)
+    if method == 'full':
+        # Gauss-Newton on |X'_1 x X'_2| = delta_obs (a curve: |X'_1|), linearised at the
+        # current field.
+        delta0, ms = dilation_gradients([r + J for r, J in zip(fb.tangents, Js)])
+        lin = sum(np.einsum('ni,ni->n', G @ theta, m) for G, m in zip(Gs, ms))
+        _add_kron(H, rhs, list(zip(Gs, ms)), delta_obs - delta0 + lin, weight * wk)
     else:
-        # Small deformation: delta ~ 1 + div V = 1 + r1.J r1 + r2.J r2.
-        div_fixed = (np.einsum('ni,ni->n', fb.r1, fixed[1])
-                     + np.einsum('ni,ni->n', fb.r2, fixed[2]))
-        _add_kron(H, rhs, [(G1, fb.r1), (G2, fb.r2)], delta_obs - 1.0 - div_fixed,
-                  cfg.dilation_weight * wk)
+        # Small deformation: delta ~ 1 + div V = 1 + r1.J r1 + r2.J r2 (a curve: t.J t).
+        div_fixed = sum(np.einsum('ni,ni->n', r, f) for r, f in zip(fb.tangents, fixed[1:]))
+        _add_kron(H, rhs, list(zip(Gs, fb.tangents)), delta_obs - 1.0 - div_fixed,
+                  weight * wk)
 
 
 def _add_point_to_point(H, rhs, B, target, w) -> None:
     """sum_i w_i |Theta^T b_i - target_i|^2: the same (K x K) Gram on each axis."""
     K = B.shape[1]
+    dim = target.shape[1]
     Bw = B * w[:, None]
     gram = Bw.T @ B
-    H4 = H.reshape(K, 3, K, 3)
-    for a in range(3):
+    H4 = H.reshape(K, dim, K, dim)
+    for a in range(dim):
         H4[:, a, :, a] += gram
-    rhs.reshape(K, 3)[:] += Bw.T @ target
+    rhs.reshape(K, dim)[:] += Bw.T @ target
 
 
 def _add_kron(H, rhs, terms, target, w) -> None:
     """sum_i w_i (sum_p kron(g_pi, m_pi) . vec(Theta) - target_i)^2 with dense rows."""
     n, K = terms[0][0].shape
-    rows = np.zeros((n, K, 3))
+    dim = terms[0][1].shape[1]
+    rows = np.zeros((n, K, dim))
     for g, m in terms:
         rows += g[:, :, None] * m[:, None, :]
-    rows = rows.reshape(n, 3 * K)
+    rows = rows.reshape(n, dim * K)
     rw = rows * w[:, None]
     H += rw.T @ rows
     rhs += rw.T @ target
 
 
-def _check_surface(points, name: str, k: int) -> Points:
-    a = np.asarray(points, dtype=np.float64)
-    if a.ndim != 2 or a.shape[1] != 3:
-        raise ValueError(f'Expected `{name}` to have shape (N, 3), got {a.shape}')
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f'`{name}` contains NaN or infinite values')
-    if a.shape[0] < max(k, 10):
-        raise ValueError(f'`{name}` has {a.shape[0]} points; at least {max(k, 10)} are needed '
-                         f'(k_neighbors={k})')
-    return a
+def _check_surfaces(before, after, k: int) -> Tuple[Points, Points]:
+    """Validate both point sets: (N, 3) surfaces or (N, 2) curves, of the same dimension."""
+    out = []
+    for a, name in ((before, 'before'), (after, 'after')):
+        a = np.asarray(a, dtype=np.float64)
+        if a.ndim != 2 or a.shape[1] not in (2, 3):
+            raise ValueError(f'Expected `{name}` to have shape (N, 3) (a surface) or (N, 2) '
+                             f'(a curve), got {a.shape}')
+        out.append(a)
+    b, a = out
+    if b.shape[1] != a.shape[1]:
+        raise ValueError(f'Expected `before` to have shape (N, {a.shape[1]}) like `after`, '
+                         f'got {b.shape}')
+    for arr, name in ((b, 'before'), (a, 'after')):
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f'`{name}` contains NaN or infinite values')
+        need = max(k, 10) if arr.shape[1] == 3 else 10
+        if arr.shape[0] < need:
+            raise ValueError(f'`{name}` has {arr.shape[0]} points; at least {need} are needed'
+                             + (f' (k_neighbors={k})' if arr.shape[1] == 3 else ''))
+    return b, a
 
 
 def _check_pairs(pairs, nb: int, na: int) -> Optional[IntArray]:
@@ -877,6 +1054,17 @@ def _farthest_points(x: FloatArray, m: int, rng: np.random.Generator) -> IntArra
 
 def _prealign(before: Points, after: Points, pairs: Optional[IntArray]) -> FloatArray:
     """T_after_before by the core ICP (or by the closed-form SVD solver on known pairs)."""
+    dim = before.shape[1]
+    if dim == 2:
+        if pairs is None:
+            raise ValueError('prealign of 2-D curves needs correspondences (the core ICP '
+                             'registers 3-D surfaces)')
+        pad = np.zeros((pairs.shape[0], 1))
+        T3 = closed_form_solve('svd', np.hstack([before[pairs[:, 0]], pad]),
+                               np.hstack([after[pairs[:, 1]], pad]))
+        T = np.eye(3)
+        T[:2, :2], T[:2, 2] = T3[:2, :2], T3[:2, 3]
+        return T
     if pairs is not None:
         return closed_form_solve('svd', before[pairs[:, 0]], after[pairs[:, 1]])
     result = register(before, after)

@@ -1,0 +1,92 @@
+"""Nonrigid motion: large bends, stretches and 2-D curves against ground truth."""
+
+from __future__ import annotations
+
+from conftest import DATA_DIR
+import numpy as np
+import pytest
+
+from rangereg_ros.core.nonrigid import NonrigidMotion
+from rangereg_ros.core.nonrigid_soft import curve_frames, soft_assignment_field
+
+
+def _sheet(rng, n):
+    return np.c_[rng.uniform(-1, 1, n), rng.uniform(-0.5, 0.5, n), np.zeros(n)]
+
+
+def _bend(p, angle):
+    """Roll the sheet isometrically about an axis parallel to y (total angle ``angle``)."""
+    r = 2.0 / angle
+    th = p[:, 0] / r
+    return np.c_[r * np.sin(th), p[:, 1], r * (1 - np.cos(th)) + p[:, 2]]
+
+
+def test_nonrigid_fish_curve_beats_cpd():
+    fish = DATA_DIR / 'cpd_nonrigid_probreg'
+    x = np.loadtxt(fish / 'fish_source.txt')
+    y = np.loadtxt(fish / 'fish_target.txt')
+    est = NonrigidMotion().fit(x, y)
+    r = est.result_
+    e = np.linalg.norm(r.moved - y, axis=1)
+    none = np.linalg.norm(x - y, axis=1).mean()
+    # no motion 0.49, pycpd (alpha = beta = 2) 0.038
+    assert e.mean() < 0.02 and e.mean() < 0.05 * none, (e.mean(), none)
+    assert r.displacement.shape == (91, 2) and r.normals.shape == (91, 2)
+    np.testing.assert_allclose(np.einsum('ij,ij->i', r.r1, r.normals), 0, atol=1e-9)
+    np.testing.assert_allclose(est.predict(x[:5]), r.displacement[:5], atol=1e-9)
+    assert set(r.fields()) == {'x', 'y', 'dx', 'dy', 'magnitude', 'dilation', 'divergence'}
+    with pytest.raises(ValueError, match=r'shape \(N, 2\)'):
+        est.predict(np.zeros((3, 3)))
+
+
+def test_nonrigid_curve_frames_of_a_circle():
+    th = np.linspace(0, 2 * np.pi, 200, endpoint=False)
+    p = 2.0 * np.c_[np.cos(th), np.sin(th)]
+    fr = curve_frames(p, 7)
+    np.testing.assert_allclose(np.abs(np.einsum('ij,ij->i', fr.normals, p / 2.0)), 1, atol=1e-6)
+    np.testing.assert_allclose(np.abs(fr.k1), 0.5, rtol=0.01)
+    np.testing.assert_allclose(np.einsum('ij,ij->i', fr.tangents[0], fr.normals), 0,
+                               atol=1e-12)
+
+
+def test_nonrigid_soft_assignment_recovers_a_smooth_warp():
+    rng = np.random.default_rng(1)
+    x = rng.uniform(-1, 1, (300, 2))
+    y = x + 0.3 * np.c_[np.sin(2 * x[:, 1]), np.cos(2 * x[:, 0])]
+    W, s2, n = soft_assignment_field(x, y, x[::5], 1.0, 0.01, outlier=0.0, iterations=150)
+    from rangereg_ros.core.nonrigid_soft import gaussian_basis
+    moved = x + gaussian_basis(x, x[::5], 1.0) @ W
+    err = np.linalg.norm(moved - y, axis=1).mean()
+    assert err < 0.1 * np.linalg.norm(y - x, axis=1).mean(), err
+    assert s2 < 1e-2 and 1 < n <= 150
+
+
+def test_nonrigid_large_bend_recovered():
+    """A 180-degree roll of a sheet, independent samples: closest points alone fail."""
+    rng = np.random.default_rng(0)
+    b = _sheet(rng, 1200)
+    a = _bend(_sheet(rng, 1200), np.pi)
+    gt = _bend(b, np.pi)
+    est = NonrigidMotion(max_centres=100).fit(b, a)
+    err = np.linalg.norm(est.result_.moved - gt, axis=1).mean()
+    none = np.linalg.norm(b - gt, axis=1).mean()
+    # no motion 0.26 m; pycpd about 0.04 m on the 2000-point bench
+    assert err < 0.04 and err < 0.15 * none, (err, none, est.start_)
+    assert est.stretch_ is not None and est.stretch_ < 0.08    # bending: held isometric
+
+
+def test_nonrigid_stretch_detected_and_not_held_isometric():
+    """A sheet stretched by 1.4 along x and bent: the isometric prior must switch off."""
+    rng = np.random.default_rng(2)
+    b = _sheet(rng, 1000)
+    a0 = _sheet(rng, 1000)
+    a = _bend(a0 * [1.4, 1.0, 1.0], np.radians(90)) * 1.0
+    gt = _bend(b * [1.4, 1.0, 1.0], np.radians(90))
+    est = NonrigidMotion(max_centres=100).fit(b, a)
+    assert est.stretch_ > 0.08
+    err = np.linalg.norm(est.result_.moved - gt, axis=1).mean()
+    held = NonrigidMotion(max_centres=100, dilation_target='isometric').fit(b, a)
+    err_held = np.linalg.norm(held.result_.moved - gt, axis=1).mean()
+    assert err < 0.15 * np.linalg.norm(b - gt, axis=1).mean(), (err, err_held)
+    assert err <= err_held + 1e-9, (err, err_held)
+    assert abs(np.median(est.result_.dilation) - 1.4) < 0.15
