@@ -41,10 +41,13 @@ interfaces: $(STAMP)
 	    -DPython3_EXECUTABLE=$$VIRTUAL_ENV/bin/python > log/interfaces.txt 2>&1 \
 	    || { cat log/interfaces.txt; exit 1; }
 
+# The numba kernels are compiled here once into their on-disk cache, so that the node's first
+# scan does not wait for the compiler (about 10 s cold; cached loads take well under 1 s).
 build: $(STAMP) interfaces
 	mkdir -p log && . $(VENV)/bin/activate && colcon --log-base log build --symlink-install \
 	    --base-paths . --build-base build --install-base install > log/colcon.txt 2>&1 \
 	    || { cat log/colcon.txt; exit 1; }
+	set +u; . $(VENV)/bin/activate && . install/setup.bash && python -m rangereg_ros.core.kernels
 
 test: build
 	set +u; . $(VENV)/bin/activate && . install/setup.bash && \

@@ -25,6 +25,8 @@
   <exec_depend>tf2_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
+  <!-- numba: compiled kernels (rosdep key python3-numba; requirements.txt pins numba 0.68.1) -->
+  <exec_depend>python3-numba</exec_depend>
   <exec_depend>python3-threadpoolctl</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>

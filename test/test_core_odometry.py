@@ -8,7 +8,6 @@ from rangereg_ros.core.config import load_config
 from rangereg_ros.core.geometry import estimate_features, invert, transform_error
 from rangereg_ros.odometry import LocalMapConfig, PipelineConfig, ScanPipeline, VoxelMap
 from rangereg_ros.sim.simulate import make_sequence
-from scipy.spatial import cKDTree
 
 
 def corner(rng, n=3000):
@@ -37,11 +36,10 @@ def lidar_pipeline(**pipe):
 
 def test_map_features_are_the_pca_of_the_k_nearest_map_points(rng):
     vm = VoxelMap(LocalMapConfig(voxel_size=0.5, points_per_voxel=50), keep_features=True)
-    vm.update(corner(rng), np.array([3.0, 3.0, 1.5]))
-    assert vm.num_pending == len(vm) > 500
-    assert vm.compute_pending_features(cKDTree(vm.points), 10, np.array([3.0, 3.0, 1.5])) \
-        == len(vm)
-    assert vm.num_pending == 0
+    added, _ = vm.update(corner(rng), np.array([3.0, 3.0, 1.5]))
+    # featured on insertion, from the map's own voxel hash grid (no k-d tree)
+    assert added == len(vm) > 500 and vm.num_pending == 0
+    assert vm.compute_pending_features(np.array([3.0, 3.0, 1.5])) == 0
     ref = estimate_features(vm.points, 10, viewpoint=np.array([3.0, 3.0, 1.5]))
     got = vm.features()
     assert np.allclose(got.covariances, ref.covariances, atol=1e-12)
@@ -58,17 +56,33 @@ def test_features_stay_with_their_points_when_the_map_is_bounded(rng):
     cfg = LocalMapConfig(voxel_size=0.5, points_per_voxel=50, max_range=6.0)
     vm = VoxelMap(cfg, keep_features=True)
     vm.update(corner(rng), np.array([3.0, 3.0, 1.5]))
-    vm.compute_pending_features(cKDTree(vm.points), 10, np.zeros(3))
     before = {tuple(p): n for p, n in zip(vm.points, vm.features().normals)}
     moved = corner(rng) + [4.0, 0.0, 0.0]
     added, removed = vm.update(moved, np.array([8.0, 3.0, 1.5]))
-    assert added > 0 and removed > 0 and 0 < vm.num_pending <= added
+    assert added > 0 and removed > 0 and vm.num_pending == 0
     f = vm.features()
-    old = ~vm._pending
     assert np.all(np.linalg.norm(vm.points - [8.0, 3.0, 1.5], axis=1) <= 6.0)
+    old = np.array([tuple(p) in before for p in vm.points])
+    assert 0 < old.sum() < len(vm)
+    # eviction moved rows about: every kept point still has its own features
     for p, n in zip(vm.points[old], f.normals[old]):
         assert np.array_equal(before[tuple(p)], n)
-    assert np.all(f.covariances[vm._pending] == 0.0)      # filled by the next rebuild
+    ref = estimate_features(vm.points, 10, viewpoint=np.array([8.0, 3.0, 1.5]))
+    new = ~old & (np.abs(ref.normals[:, 2]) > 0.99)           # new floor points
+    assert new.sum() > 100 and np.all(np.abs(f.normals[new, 2]) > 0.99)
+
+
+def test_map_bounds_evict_the_oldest_beyond_max_points(rng):
+    cfg = LocalMapConfig(voxel_size=0.5, points_per_voxel=50, max_points=2000)
+    vm = VoxelMap(cfg)
+    n1, _ = vm.update(corner(rng), np.zeros(3))
+    second = corner(rng) + [20.0, 0.0, 0.0]
+    added, removed = vm.update(second, np.array([23.0, 3.0, 1.5]))
+    assert 1000 < n1 < 2000 and 1000 < added < 2000 and n1 + added > 2000
+    # the first corner is older: only its points go, the second stays whole
+    assert len(vm) == 2000 and removed == n1 + added - 2000
+    assert np.count_nonzero(vm.points[:, 0] > 19.0) == added
+    assert vm.grid.num_voxels > 0 and len(vm.grid.points) == len(vm)
 
 
 def test_lidar_preset_tracks_a_simulated_sequence(indoor):
@@ -79,8 +93,10 @@ def test_lidar_preset_tracks_a_simulated_sequence(indoor):
         res = pipe.process(sc.points, sc.stamp)
         dt, dr = transform_error(res.T_odom_sensor, poses[sc.index])
         assert dt < 0.03 and np.degrees(dr) < 0.5, (sc.index, dt, np.degrees(dr))
-        # points wait for their features until the target is next rebuilt
-        assert pipe.map.num_pending <= pipe._map_changes
+        # the target is the map as it is now, searched through the map's own grid
+        level = pipe._target.levels[0]
+        assert level.index is pipe.map.grid and len(level) == len(pipe.map)
+        assert pipe.map.num_pending < 0.01 * len(pipe.map)
         if not res.first:
             # the scan was thinned once, and its registered rows index the filtered scan
             assert res.source_rows is not None and len(res.source_rows) < res.num_valid
@@ -90,10 +106,24 @@ def test_lidar_preset_tracks_a_simulated_sequence(indoor):
             assert np.allclose(rc[:, :3], want)
 
 
-def test_target_is_rebuilt_only_after_enough_map_changes(indoor):
+def test_no_k_d_tree_is_built_over_the_incremental_map(indoor):
     scans, _ = indoor
-    every = lidar_pipeline(**{'local_map.rebuild_fraction': 0.0})
-    lazy = lidar_pipeline(**{'local_map.rebuild_fraction': 0.5})
+    pipe = lidar_pipeline()
+    for sc in scans[:4]:
+        pipe.process(sc.points, sc.stamp)
+        assert pipe._target.levels[0]._tree is None
+
+
+def test_a_sampled_map_target_is_rebuilt_only_after_enough_map_changes(indoor):
+    scans, _ = indoor
+
+    def sampled(frac):
+        cfg = PipelineConfig().with_overrides({'max_range': 30.0, 'local_map.voxel_size': 0.5,
+                                               'local_map.rebuild_fraction': frac})
+        return ScanPipeline(load_config('point_to_plane'), cfg)
+
+    every, lazy = sampled(0.0), sampled(0.5)
+    assert not every.incremental
     rebuilt = {'every': 0, 'lazy': 0}
     for sc in scans[:6]:
         for name, pipe in (('every', every), ('lazy', lazy)):
@@ -101,8 +131,6 @@ def test_target_is_rebuilt_only_after_enough_map_changes(indoor):
             pipe.process(sc.points, sc.stamp)
             rebuilt[name] += pipe._target is not before
     assert rebuilt['every'] == 6 and 1 <= rebuilt['lazy'] < 6
-    # a deferred rebuild still features every point once it happens
-    assert lazy.map.num_pending <= lazy._map_changes
 
 
 def test_a_bad_scan_leaves_the_incremental_map_untouched(indoor):
@@ -140,3 +168,24 @@ def test_reconfigure_keeps_the_map_and_refeatures_it(indoor):
     assert not pipe.incremental and len(pipe.map) == n
     res = pipe.process(scans[5].points, scans[5].stamp)
     assert transform_error(invert(poses[5]) @ res.T_odom_sensor, np.eye(4))[0] < 0.03
+
+
+@pytest.mark.parametrize('again', [0, 2])
+def test_map_points_are_featured_again_once_later_scans_fill_their_neighbourhood(rng, again):
+    cfg = LocalMapConfig(voxel_size=0.5, points_per_voxel=50, refeature_after=again)
+    vm = VoxelMap(cfg, keep_features=True)
+    x = np.arange(0.0, 4.0, 0.25) + 0.1
+    line = np.column_stack([x, np.zeros_like(x), rng.normal(0, 0.01, x.shape)])
+    vm.update(line, np.array([2.0, 0.0, 2.0]))
+    # a one-ring strip: its PCA normal is across the strip, not the surface's
+    assert np.all(np.abs(vm.features().normals[:, 1]) > 0.9)
+    for _ in range(2):
+        plane = np.column_stack([rng.uniform(0, 4, (800, 2)) - [0, 2], np.zeros(800)])
+        vm.update(plane, np.array([2.0, 0.0, 2.0]))
+    strip = np.abs(vm.points[:, 1]) < 1e-12
+    assert strip.sum() == x.shape[0]
+    nz = np.abs(vm.features().normals[strip, 2])
+    if again:
+        assert np.all(nz > 0.95)           # now the floor's normal
+    else:
+        assert np.all(nz < 0.5)            # kept from the strip alone

@@ -295,6 +295,14 @@ def _planar_features(points: Points, idx, viewpoint) -> LocalFeatures:
 
 def regularized_covariances(features: LocalFeatures, epsilon: float) -> FloatArray:
     """GICP plane-like covariances: eigenvalues set to (eps, 1, 1) (Segal 2009, Sec. III.B)."""
-    # V diag(eps, 1, 1) V^T = I - (1 - eps) n n^T for the unit normal n = v_0.
-    n = features.normals
+    return plane_covariances(features.normals, epsilon)
+
+
+def plane_covariances(normals: Normals, epsilon: float) -> FloatArray:
+    """
+    ``V diag(eps, 1, 1) V^T = I - (1 - eps) n n^T`` for unit normals n = v_0 (Segal 2009).
+
+    A zero normal (a point without a surface estimate) gives the isotropic ``I``.
+    """
+    n = np.asarray(normals, dtype=np.float64)
     return np.eye(3)[None] - (1.0 - epsilon) * n[:, :, None] * n[:, None, :]

@@ -20,9 +20,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .config import load_config, RegistrationConfig
-from .geometry import (estimate_features, LocalFeatures, orthonormalize, project_planar,
-                       regularized_covariances, rotate_vectors, rotation_angle,
-                       transform_points)
+from .geometry import (estimate_features, LocalFeatures, orthonormalize, plane_covariances,
+                       project_planar, regularized_covariances, rotate_vectors,
+                       rotation_angle, transform_points)
 from .matching import TargetLevel
 from .metrics import METRICS
 from .models import PointSet
@@ -145,13 +145,15 @@ class Registration:
     # ------------------------------------------------------------------ target
     def prepare_target(self, target: Any, normals: Optional[FloatArray] = None,
                        organized_shape=None, features: Optional[LocalFeatures] = None,
-                       resolution: float = 0.0) -> PreparedTarget:
+                       resolution: float = 0.0, index: Any = None) -> PreparedTarget:
         """
         Build search structures and features for every schedule level.
 
         ``features`` (normals, covariances, ... per target point, e.g. cached by a map) are
         used as they are when the target is not sampled; ``resolution`` [m] overrides the
-        automatic length scale (a map keeps its voxel edge).
+        automatic length scale (a map keeps its voxel edge). ``index`` (a nearest-neighbour
+        index over exactly these points, e.g. a map's voxel hash grid; see
+        :meth:`~.matching.TargetLevel.nearest`) replaces the k-d tree of an unsampled target.
         """
         if isinstance(target, PreparedTarget):
             return target
@@ -172,7 +174,11 @@ class Registration:
             target_pts = as_points(target.sample_points(min(spacing, diag / 50.0)), 'target')
         else:
             target_pts = as_points(target, 'target')
+        n_given = len(target_pts)
         target_pts, normals = _finite(target_pts, normals)
+        if index is not None and len(target_pts) != n_given:
+            raise ValueError('prepare_target: an index needs finite target points (it indexes '
+                             'the rows as given)')
         if len(target_pts) == 0:
             raise RegistrationError('the target has no finite points')
         f = c.features
@@ -203,17 +209,20 @@ class Registration:
             else:
                 idx = None
                 feats = features
-            if idx is None:   # unsampled target: one tree and one feature set for all levels
+            whole = idx is None
+            if whole:         # unsampled target: one index and one feature set for all levels
                 shared = next(iter(by_level.values()), None)
                 if shared is not None:
                     by_level[li] = shared
                     continue
-                idx = np.arange(len(target_pts))
             by_level[li] = TargetLevel(
-                target_pts[idx], f.k_neighbors, f.covariance_epsilon, model=model,
-                organized_shape=organized_shape if len(idx) == len(target_pts) else None,
+                target_pts if whole else target_pts[idx], f.k_neighbors,
+                f.covariance_epsilon, model=model,
+                organized_shape=organized_shape if whole or len(idx) == len(target_pts)
+                else None,
                 viewpoint=np.array([f.viewpoint_x, f.viewpoint_y, f.viewpoint_z]),
-                normals=None if normals is None else normals[idx], features=feats)
+                normals=normals if whole or normals is None else normals[idx],
+                features=feats, index=index if whole and model is None else None)
         levels = [by_level[i] for i in range(len(c.schedule.scales))]
         return PreparedTarget(levels, c.schedule.scales, time.perf_counter() - t0, res)
 
@@ -382,9 +391,9 @@ class Registration:
             R = T[:3, :3]
             corr.source_cov = np.matmul(np.matmul(R, cov[corr.source_idx]), R.T)
             if tgt.model is not None:
-                corr.target_cov = _plane_cov(corr.target_normals, tgt.covariance_epsilon)
+                corr.target_cov = plane_covariances(corr.target_normals, tgt.covariance_epsilon)
             else:
-                corr.target_cov = tgt.covariances[corr.target_idx]
+                corr.target_cov = tgt.covariances_at(corr.target_idx)
         return corr, w
 
     def _uncertainty(self, corr: Correspondences, w, pts):
@@ -412,11 +421,6 @@ class Registration:
         except np.linalg.LinAlgError:
             cov[:] = np.inf
         return cov, Degeneracy(cond, lam, dirs, bool(weak.any()))
-
-
-def _plane_cov(normals, eps):
-    """Plane-like covariance ``I - (1 - eps) n n^T`` for analytic targets (Segal 2009)."""
-    return np.eye(3)[None] - (1.0 - eps) * np.einsum('ni,nj->nij', normals, normals)
 
 
 def _spacing(points) -> float:

@@ -15,7 +15,7 @@ from typing import Any, Dict, Optional, Tuple
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .geometry import (estimate_features, LocalFeatures, query_workers,
+from .geometry import (estimate_features, LocalFeatures, plane_covariances, query_workers,
                        regularized_covariances)
 from .registry import check_range, Registry
 from .types import ConfigError, Correspondences, FloatArray, Normals, Points
@@ -34,14 +34,15 @@ class TargetLevel:
                  model: Any = None, organized_shape: Optional[Tuple[int, int]] = None,
                  viewpoint: Optional[FloatArray] = None,
                  normals: Optional[Normals] = None,
-                 features: Optional[LocalFeatures] = None) -> None:
+                 features: Optional[LocalFeatures] = None, index: Any = None) -> None:
         self.points = np.ascontiguousarray(points, dtype=np.float64)
         self.model = model
         self.k_neighbors = k_neighbors
         self.covariance_epsilon = covariance_epsilon
         self.organized_shape = organized_shape
         self.viewpoint = viewpoint
-        self.tree = cKDTree(self.points) if len(self.points) else None
+        self.index = index
+        self._tree: Optional[cKDTree] = None
         self._features: Optional[LocalFeatures] = features
         self._given_normals = normals
         self._cov: Optional[FloatArray] = None
@@ -50,6 +51,34 @@ class TargetLevel:
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
+
+    @property
+    def tree(self) -> Optional[cKDTree]:
+        """Return a k-d tree over :attr:`points`, built on first use (None for no points)."""
+        if self._tree is None and len(self.points):
+            self._tree = cKDTree(self.points)
+        return self._tree
+
+    def nearest(self, queries: Points, max_distance: float) -> Tuple[FloatArray, np.ndarray]:
+        """
+        Distance and row of each query's closest target point within ``max_distance``.
+
+        Missing neighbours have distance inf. A given ``index`` (an object with
+        ``nearest(queries, max_distance)`` over exactly :attr:`points`, e.g. a map's
+        :class:`~rangereg_ros.core.voxel_hash.VoxelHashGrid`) answers bounded queries;
+        otherwise the k-d tree does.
+        """
+        if self.index is not None and np.isfinite(max_distance):
+            return self.index.nearest(queries, max_distance)
+        bound = max_distance if np.isfinite(max_distance) else np.inf
+        return self.tree.query(queries, k=1, distance_upper_bound=bound,
+                               workers=query_workers(len(queries)))
+
+    def covariances_at(self, rows: np.ndarray) -> FloatArray:
+        """Return the GICP covariances of the given rows (computed for those rows only)."""
+        if self._cov is not None:
+            return self._cov[rows]
+        return plane_covariances(self.features.normals[rows], self.covariance_epsilon)
 
     @property
     def features(self) -> LocalFeatures:
@@ -159,9 +188,7 @@ class ClosestPointMatcher(Matcher):
             keep = np.flatnonzero(cp.distances <= max_distance)
             c = _pairs(keep, cp.index[keep], source, target, cp.points[keep], cp.normals[keep])
             return c
-        bound = max_distance if np.isfinite(max_distance) else np.inf
-        d, j = target.tree.query(source, k=1, distance_upper_bound=bound,
-                                 workers=query_workers(len(source)))
+        d, j = target.nearest(source, max_distance)
         keep = np.flatnonzero(np.isfinite(d))
         return _pairs(keep, j[keep], source, target, distances=d[keep])
 

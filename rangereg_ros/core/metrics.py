@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import FrozenSet, Tuple
 
+import numba
 import numpy as np
 
 from .geometry import make_transform, skew, so3_exp
@@ -192,35 +193,68 @@ class PlaneToPlaneMetric(Metric):
         return corr.distances
 
     def system(self, corr, w):
-        p = corr.source_points
-        e = corr.target_points - p
-        M = inv3_symmetric(corr.target_cov + corr.source_cov)       # (K, 3, 3)
-        Mw = M * w[:, None, None]
-        # J_i = [[p]x, -I]; H = sum J^T M J, g = sum J^T M e; [p]x^T v = v x p.
-        P = skew(p)
-        Pt = P.transpose(0, 2, 1)
-        H = np.zeros((6, 6))
-        H[:3, :3] = np.matmul(Pt, np.matmul(Mw, P)).sum(axis=0)
-        H[:3, 3:] = -np.matmul(Pt, Mw).sum(axis=0)
-        H[3:, :3] = H[:3, 3:].T
-        H[3:, 3:] = Mw.sum(axis=0)
-        Me = np.matmul(Mw, e[:, :, None])[:, :, 0]
-        g = np.concatenate([np.cross(Me, p).sum(axis=0), -Me.sum(axis=0)])
-        cost = float(np.einsum('ni,ni->', e, Me))
-        return H, g, cost, 3 * len(corr)
+        return _gicp_system(np.ascontiguousarray(corr.source_points),
+                            np.ascontiguousarray(corr.target_points),
+                            np.ascontiguousarray(corr.source_cov),
+                            np.ascontiguousarray(corr.target_cov),
+                            np.ascontiguousarray(w, dtype=np.float64)) + (3 * len(corr),)
 
 
-def inv3_symmetric(A: FloatArray) -> FloatArray:
-    """Inverse of symmetric positive-definite 3x3 matrices via the adjugate (vectorised)."""
-    a, b, c = A[:, 0, 0], A[:, 0, 1], A[:, 0, 2]
-    d, e, f = A[:, 1, 1], A[:, 1, 2], A[:, 2, 2]
-    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
-    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
-    det = a * c00 + b * c01 + c * c02
-    if not np.all(np.abs(det) > 1e-300):
-        return np.linalg.inv(A)
-    out = np.empty_like(A)
-    out[:, 0, 0], out[:, 0, 1], out[:, 0, 2] = c00, c01, c02
-    out[:, 1, 0], out[:, 1, 1], out[:, 1, 2] = c01, c11, c12
-    out[:, 2, 0], out[:, 2, 1], out[:, 2, 2] = c02, c12, c22
-    return out / det[:, None, None]
+@numba.njit(cache=True)
+def _gicp_system(p, q, Cs, Ct, w):
+    """
+    GICP normal equations ``H = sum J^T M J``, ``g = sum J^T M e`` (Segal et al. 2009, Eq. 2).
+
+    ``e = q - p``, ``M = w (C_q + C_p)^-1`` with the source covariance already rotated,
+    ``J = [[p]x, -I]`` for the left perturbation (rotation first); returns (H, g, cost).
+    """
+    H = np.zeros((6, 6))
+    g = np.zeros(6)
+    cost = 0.0
+    C = np.empty((3, 3))
+    M = np.empty((3, 3))
+    P = np.empty((3, 3))
+    A = np.empty((3, 3))
+    for n in range(p.shape[0]):
+        for i in range(3):
+            for j in range(3):
+                C[i, j] = Ct[n, i, j] + Cs[n, i, j]
+        a, b, c = C[0, 0], C[0, 1], C[0, 2]
+        d, e_, f = C[1, 1], C[1, 2], C[2, 2]
+        c00, c01, c02 = d * f - e_ * e_, c * e_ - b * f, b * e_ - c * d
+        c11, c12, c22 = a * f - c * c, b * c - a * e_, a * d - b * b
+        det = a * c00 + b * c01 + c * c02
+        if abs(det) > 1e-300:
+            s = w[n] / det
+            M[0, 0], M[0, 1], M[0, 2] = c00 * s, c01 * s, c02 * s
+            M[1, 0], M[1, 1], M[1, 2] = c01 * s, c11 * s, c12 * s
+            M[2, 0], M[2, 1], M[2, 2] = c02 * s, c12 * s, c22 * s
+        else:
+            M[:, :] = np.linalg.inv(C) * w[n]
+        x, y, z = p[n, 0], p[n, 1], p[n, 2]
+        P[0, 0], P[0, 1], P[0, 2] = 0.0, -z, y
+        P[1, 0], P[1, 1], P[1, 2] = z, 0.0, -x
+        P[2, 0], P[2, 1], P[2, 2] = -y, x, 0.0
+        e0, e1, e2 = q[n, 0] - x, q[n, 1] - y, q[n, 2] - z
+        for i in range(3):
+            for j in range(3):
+                A[i, j] = M[i, 0] * P[0, j] + M[i, 1] * P[1, j] + M[i, 2] * P[2, j]
+        for i in range(3):
+            for j in range(3):
+                H[i, j] += P[0, i] * A[0, j] + P[1, i] * A[1, j] + P[2, i] * A[2, j]
+                H[i, 3 + j] -= P[0, i] * M[0, j] + P[1, i] * M[1, j] + P[2, i] * M[2, j]
+                H[3 + i, 3 + j] += M[i, j]
+        m0 = M[0, 0] * e0 + M[0, 1] * e1 + M[0, 2] * e2
+        m1 = M[1, 0] * e0 + M[1, 1] * e1 + M[1, 2] * e2
+        m2 = M[2, 0] * e0 + M[2, 1] * e1 + M[2, 2] * e2
+        g[0] += m1 * z - m2 * y                  # (M e) x p
+        g[1] += m2 * x - m0 * z
+        g[2] += m0 * y - m1 * x
+        g[3] -= m0
+        g[4] -= m1
+        g[5] -= m2
+        cost += e0 * m0 + e1 * m1 + e2 * m2
+    for i in range(3):
+        for j in range(3):
+            H[3 + j, i] = H[i, 3 + j]
+    return H, g, cost

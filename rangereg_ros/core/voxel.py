@@ -35,13 +35,6 @@ def _group_heads(sorted_keys: np.ndarray) -> np.ndarray:
     return head
 
 
-def rank_in_voxel(sorted_keys: np.ndarray) -> np.ndarray:
-    """0, 1, 2 ... within each run of equal sorted keys."""
-    n = sorted_keys.shape[0]
-    idx = np.arange(n)
-    return idx - np.maximum.accumulate(np.where(_group_heads(sorted_keys), idx, 0))
-
-
 def first_per_voxel(points: Points, voxel_size: float) -> np.ndarray:
     """Return the indices (sorted) of one point in each voxel, any point of it."""
     if points.shape[0] == 0:

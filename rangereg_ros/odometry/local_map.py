@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Any, Tuple
+from typing import Any, Optional, Tuple
 
 import numpy as np
 
 from rangereg_ros.core.geometry import LocalFeatures, symmetric_eig3
-from rangereg_ros.core.voxel import first_per_voxel, rank_in_voxel, voxel_keys
+from rangereg_ros.core.voxel import first_per_voxel
+from rangereg_ros.core.voxel_hash import VoxelHashGrid
 
 from .config import LocalMapConfig
 
@@ -23,38 +24,76 @@ class VoxelMap:
     Each voxel keeps its first ``points_per_voxel`` points (points already in the map win,
     so the map is not overwritten by every new scan); points farther than ``max_range``
     from the latest sensor position are dropped, and beyond ``max_points`` the oldest go.
-    Points are stored in insertion order.
+    The points live in a :class:`~rangereg_ros.core.voxel_hash.VoxelHashGrid` (:attr:`grid`),
+    updated in place: a scan's insertion and the evictions cost time in proportion to the
+    scan, and the grid answers the registration's nearest-neighbour queries exactly within
+    the gate, so no k-d tree is ever rebuilt. Row order is not insertion order (eviction
+    fills holes from the end).
 
     With ``keep_features`` the map also keeps local surface features (normal, curvature,
     neighbourhood covariance and its eigenvalues) per point, computed once, when the point
-    has entered the map, from its k nearest map points (:meth:`compute_pending_features`),
-    so that the registration target is not re-featured every scan: the plane-like GICP
-    covariances (Segal, Haehnel and Thrun 2009, Sec. III.B) of a map point depend only on its
-    neighbourhood, which changes little once the point is in the map.
+    enters the map, from its ``feature_k`` nearest map points within two voxel edges
+    (:meth:`compute_pending_features`), and once more ``refeature_after`` scans later: the
+    plane-like GICP covariances (Segal, Haehnel and Thrun 2009, Sec. III.B) of a map point
+    depend only on its neighbourhood, which changes little once a few scans have seen it,
+    so the target is not re-featured every scan. (A neighbourhood from the one scan that
+    brought a point is often a strip of one or two rings, whose plane is poorly defined;
+    the second estimate sees the following scans too.) Points with fewer than three
+    neighbours there stay pending (zero features: an isotropic GICP covariance) until some
+    arrive.
     """
 
-    def __init__(self, config: LocalMapConfig, keep_features: bool = False) -> None:
+    def __init__(self, config: LocalMapConfig, keep_features: bool = False,
+                 feature_k: int = 10) -> None:
         self.config = config
         self.keep_features = keep_features
+        self.feature_k = int(feature_k)
         self.clear()
 
     def __len__(self) -> int:
-        return int(self.points.shape[0])
+        return len(self.grid)
+
+    @property
+    def points(self) -> np.ndarray:
+        """Return the map points (N, 3; odom frame), a view valid until the map next changes."""
+        return self.grid.points
+
+    @property
+    def feature_radius(self) -> float:
+        """Return the distance [m] within which a map point's feature neighbours are searched."""
+        return 2.0 * self.config.voxel_size
 
     def clear(self) -> None:
-        self.points = np.zeros((0, 3))
-        self._keys = np.zeros(0, dtype=np.int64)
+        self.grid = VoxelHashGrid(self.config.voxel_size, self.config.points_per_voxel)
         self._feat = np.zeros((0, _F_WIDTH))
-        self._pending = np.zeros(0, dtype=bool)
+        self._pending_rows = np.zeros(0, dtype=bool)
 
-    def set_points(self, points: np.ndarray) -> None:
-        """Replace the content (e.g. after reconfiguring); all features become pending."""
+    @property
+    def _pending(self) -> np.ndarray:
+        return self._pending_rows[:len(self)]
+
+    def set_points(self, points: np.ndarray, viewpoint: Optional[np.ndarray] = None) -> None:
+        """Replace the content (e.g. after reconfiguring); features are computed anew."""
         self.clear()
-        self.points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        self._keys = voxel_keys(self.points, self.config.voxel_size)
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        self._insert(p)
+        self.compute_pending_features(np.zeros(3) if viewpoint is None else viewpoint)
+
+    def _insert(self, new: np.ndarray) -> int:
+        n0 = len(self)
+        accepted = self.grid.insert(new)
+        n = len(self)
         if self.keep_features:
-            self._feat = np.zeros((self.points.shape[0], _F_WIDTH))
-            self._pending = np.ones(self.points.shape[0], dtype=bool)
+            if n > self._feat.shape[0]:
+                cap = max(n, 2 * self._feat.shape[0])
+                feat = np.zeros((cap, _F_WIDTH))
+                feat[:n0] = self._feat[:n0]
+                pend = np.zeros(cap, dtype=bool)
+                pend[:n0] = self._pending_rows[:n0]
+                self._feat, self._pending_rows = feat, pend
+            self._feat[n0:n] = 0.0
+            self._pending_rows[n0:n] = True
+        return int(np.count_nonzero(accepted))
 
     def update(self, points_odom: np.ndarray, origin: np.ndarray,
                thinned: bool = False) -> Tuple[int, int]:
@@ -62,39 +101,31 @@ class VoxelMap:
         Insert aligned points (odom frame) seen from ``origin`` and apply the bounds.
 
         ``thinned``: the points are already one per (insert_fraction x voxel_size) cell.
+        With ``keep_features`` the new points are featured before this returns.
         Returns (points added, points removed).
         """
         cfg = self.config
         new = points_odom if thinned else \
             points_odom[first_per_voxel(points_odom, cfg.insert_fraction * cfg.voxel_size)]
-        new_keys = voxel_keys(new, cfg.voxel_size)
-        # existing points keep their voxel; new ones fill what is left of points_per_voxel
-        uniq, counts = np.unique(self._keys, return_counts=True)
-        order = np.argsort(new_keys)
-        sk = new_keys[order]
-        if uniq.shape[0]:
-            pos = np.minimum(np.searchsorted(uniq, sk), uniq.shape[0] - 1)
-            have = np.where(uniq[pos] == sk, counts[pos], 0)
-        else:
-            have = np.zeros(sk.shape[0], dtype=np.int64)
-        accept = np.zeros(new.shape[0], dtype=bool)
-        accept[order] = have + rank_in_voxel(sk) < cfg.points_per_voxel
-        added = int(accept.sum())
-        self.points = np.concatenate([self.points, new[accept]])
-        self._keys = np.concatenate([self._keys, new_keys[accept]])
-        if self.keep_features:
-            self._feat = np.concatenate([self._feat, np.zeros((added, _F_WIDTH))])
-            self._pending = np.concatenate([self._pending, np.ones(added, dtype=bool)])
-        d = self.points - origin
-        keep = np.einsum('ij,ij->i', d, d) <= cfg.max_range ** 2
-        kept = np.flatnonzero(keep)
-        if kept.shape[0] > cfg.max_points:         # the oldest go first
-            keep[kept[:-cfg.max_points]] = False
-        removed = int(keep.shape[0] - keep.sum())
+        added = self._insert(new)
+        d = self.grid.points - origin
+        drop = np.einsum('ij,ij->i', d, d) > cfg.max_range ** 2
+        excess = len(self) - int(np.count_nonzero(drop)) - cfg.max_points
+        if excess > 0:                             # the oldest go first
+            k = int(np.count_nonzero(drop)) + excess
+            birth = np.where(drop, -1, self.grid.birth)
+            drop[np.argpartition(birth, k - 1)[:k]] = True
+        removed = int(np.count_nonzero(drop))
         if removed:
-            self.points, self._keys = self.points[keep], self._keys[keep]
+            donors, holes = self.grid.remove(drop)
             if self.keep_features:
-                self._feat, self._pending = self._feat[keep], self._pending[keep]
+                self._feat[holes] = self._feat[donors]
+                self._pending_rows[holes] = self._pending_rows[donors]
+        if self.keep_features:
+            again = cfg.refeature_after
+            if again > 0:        # once more, now that later scans have filled the neighbourhood
+                self._pending_rows[:len(self)] |= self.grid.birth == self.grid.inserts - 1 - again
+            self.compute_pending_features(origin)
         return added, removed
 
     @property
@@ -103,51 +134,49 @@ class VoxelMap:
         return int(np.count_nonzero(self._pending)) if self.keep_features else 0
 
     def features(self) -> Any:
-        """
-        Return the per-point features as a core ``LocalFeatures`` viewing the map's arrays.
-
-        Rows of points that entered since the last :meth:`compute_pending_features` are
-        zero until that call fills them in place.
-        """
+        """Return the per-point features as a core ``LocalFeatures`` viewing the map's arrays."""
         if not self.keep_features:
             raise RuntimeError('this VoxelMap keeps no features (keep_features=False)')
-        f = self._feat
+        f = self._feat[:len(self)]
         return LocalFeatures(f[:, _F_NORMAL], f[:, _F_CURV], f[:, _F_COV].reshape(-1, 3, 3),
                              f[:, _F_EVALS])
 
-    def compute_pending_features(self, tree: Any, k: int, viewpoint: np.ndarray,
-                                 workers: int = 1) -> int:
+    def compute_pending_features(self, viewpoint: np.ndarray) -> int:
         """
-        PCA features of the pending points from their ``k`` nearest map points.
+        PCA features of the pending points from their nearest map points (``feature_k``).
 
-        ``tree`` is a k-d tree over exactly :attr:`points` (e.g. the one the registration
-        target built); normals are oriented towards ``viewpoint`` (the sensor position);
-        curvature is the surface variation of Pauly, Gross and Kobbelt 2002. Returns the
-        number of points featured.
+        Normals are oriented towards ``viewpoint`` (the sensor position); curvature is the
+        surface variation of Pauly, Gross and Kobbelt 2002. Returns the number of points
+        featured.
         """
+        if not self.keep_features:
+            return 0
         rows = np.flatnonzero(self._pending)
         if rows.shape[0] == 0:
             return 0
-        k = int(min(k, self.points.shape[0]))
-        q = self.points[rows]
+        pts = self.grid.points
+        q = pts[rows]
+        dist, idx = self.grid.knn(q, self.feature_k, self.feature_radius)
+        valid = idx >= 0
+        cnt = valid.sum(axis=1)
+        ok = cnt >= 3
+        rows, q, idx, valid, cnt = rows[ok], q[ok], idx[ok], valid[ok], cnt[ok]
+        if rows.shape[0] == 0:
+            return 0
+        nb = pts[np.where(valid, idx, rows[:, None])]
+        w = valid[:, :, None]
+        mean = (nb * w).sum(axis=1, keepdims=True) / cnt[:, None, None]
+        d = (nb - mean) * w
+        cov = np.matmul(d.transpose(0, 2, 1), d) / cnt[:, None, None]
+        evals, normals = symmetric_eig3(cov)
+        evals = np.clip(evals, 0.0, None)
+        flip = np.einsum('ij,ij->i', normals, np.asarray(viewpoint, dtype=float) - q) < 0
+        normals[flip] *= -1
+        total = evals.sum(axis=1)
         f = self._feat
-        if k < 3:
-            f[rows] = 0.0
-            f[rows, 2] = 1.0
-            f[rows, 7::4] = 1e-6
-        else:
-            _, idx = tree.query(q, k=k, workers=workers)
-            nb = self.points[idx.reshape(rows.shape[0], k)]
-            d = nb - nb.mean(axis=1, keepdims=True)
-            cov = np.matmul(d.transpose(0, 2, 1), d) / k
-            evals, normals = symmetric_eig3(cov)
-            evals = np.clip(evals, 0.0, None)
-            flip = np.einsum('ij,ij->i', normals, np.asarray(viewpoint, dtype=float) - q) < 0
-            normals[flip] *= -1
-            total = evals.sum(axis=1)
-            f[rows, _F_NORMAL] = normals
-            f[rows, _F_CURV] = np.where(total > 0, evals[:, 0] / np.maximum(total, 1e-300), 0.0)
-            f[rows, _F_EVALS] = evals
-            f[rows, _F_COV] = cov.reshape(-1, 9)
-        self._pending[rows] = False
+        f[rows, _F_NORMAL] = normals
+        f[rows, _F_CURV] = np.where(total > 0, evals[:, 0] / np.maximum(total, 1e-300), 0.0)
+        f[rows, _F_EVALS] = evals
+        f[rows, _F_COV] = cov.reshape(-1, 9)
+        self._pending_rows[rows] = False
         return int(rows.shape[0])

@@ -48,7 +48,6 @@ from typing import Any, Dict, Optional, Tuple
 import warnings
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from rangereg_ros.core.config import default_config, RegistrationConfig
 from rangereg_ros.core.geometry import (invert, make_transform, orthonormalize,
@@ -148,7 +147,8 @@ class ScanPipeline:
         m = self._reg.metric
         needs = bool(m.needs_target_normals or m.needs_covariances
                      or self._reg.needs_source_features)
-        self.map = VoxelMap(self.config.local_map, keep_features=self.incremental and needs)
+        self.map = VoxelMap(self.config.local_map, keep_features=self.incremental and needs,
+                            feature_k=self.registration_config.features.k_neighbors)
 
     def reconfigure(self, registration: RegistrationConfig, config: PipelineConfig) -> bool:
         """Swap configurations; keeps tracking unless the reference changed. True if reset."""
@@ -164,41 +164,28 @@ class ScanPipeline:
         if must_reset:
             self.reset()
         else:
-            self.map.set_points(map_points)
+            self.map.set_points(map_points, None if self.pose is None else self.pose[:3, 3])
             if self._last_points is not None and self.config.reference == 'previous':
                 self._target = self._reg.prepare_target(self._last_points)
             elif self.config.reference == 'local_map' and len(self.map):
-                self._target = self._prepare_map_target(self.pose[:3, 3])
+                self._target = self._prepare_map_target()
         return must_reset
 
-    def _prepare_map_target(self, origin: np.ndarray) -> Any:
+    def _prepare_map_target(self) -> Any:
         """
         Build the registration target for the local map and restart the change count.
 
-        Incremental mode hands the map's kept features and its voxel edge to the core
-        (which uses them as given: the target is not sampled) and features only the points
-        that entered since the last scan, with the k-d tree the target built anyway.
+        Incremental mode hands the map's kept features, its voxel edge and its voxel hash
+        grid (the nearest-neighbour index) to the core, which uses them as given: the target
+        is not sampled and no k-d tree is built, so this is cheap enough for every scan.
         """
         self._map_changes, self._target_size = 0, len(self.map)
         if not self.incremental:
             return self._reg.prepare_target(self.map.points)
-        edge = self.config.local_map.voxel_size
-        if not self.map.keep_features:
-            return self._reg.prepare_target(self.map.points, resolution=edge)
-        feats = self.map.features()
-        target = self._reg.prepare_target(self.map.points, features=feats, resolution=edge)
-        level = target.levels[0]
-        if self.map.num_pending:
-            if level.features is not feats or len(level) != len(self.map):
-                # the core did not keep the given arrays: feature the map, then prepare again
-                self.map.compute_pending_features(cKDTree(self.map.points),
-                                                  self.registration_config.features.k_neighbors,
-                                                  origin)
-                return self._reg.prepare_target(self.map.points, features=self.map.features(),
-                                                resolution=edge)
-            self.map.compute_pending_features(
-                level.tree, self.registration_config.features.k_neighbors, origin)
-        return target
+        feats = self.map.features() if self.map.keep_features else None
+        return self._reg.prepare_target(self.map.points, features=feats,
+                                        resolution=self.config.local_map.voxel_size,
+                                        index=self.map.grid)
 
     def reset(self) -> None:
         """Forget the trajectory and the map; the next scan starts at ``initial_pose``."""
@@ -393,9 +380,9 @@ class ScanPipeline:
             added, removed = self.map.update(transform_points(pose, source), pose[:3, 3],
                                              thinned=source_rows is not None)
             self._map_changes += added + removed
-            if self._target is None or self._map_changes > \
+            if self.incremental or self._target is None or self._map_changes > \
                     self.config.local_map.rebuild_fraction * self._target_size:
-                self._target = self._prepare_map_target(pose[:3, 3])
+                self._target = self._prepare_map_target()
         t3 = time.perf_counter()
         if result is not None:
             self._recent_rmse.append(float(result.rmse))

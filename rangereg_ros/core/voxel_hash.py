@@ -1,0 +1,425 @@
+"""
+A voxel hash grid: a point store with exact gated nearest-neighbour queries, updated in place.
+
+The grid hashes integer voxel coordinates (the spatial hash of Teschner et al., "Optimized
+spatial hashing for collision detection of deformable objects", VMV 2003) into an
+open-addressing table; each voxel keeps the rows of at most ``per_voxel`` points of a compact
+point array. Queries visit only the voxels whose box meets the query ball, so a nearest
+neighbour within ``max_distance`` is exact (not the "27 neighbouring voxels" approximation of
+KISS-ICP, Vizzo et al. 2023, which misses points when the gate exceeds the voxel edge), and
+inserting or removing a scan costs time in proportion to the scan, not to the map: no k-d
+tree is rebuilt when the map changes.
+
+Rows are compact (``points[:len(grid)]`` are all valid); removal moves the last rows into the
+holes, so row order is not insertion order (the grid keeps a ``birth`` counter per row for
+oldest-first eviction). Callers keeping per-row data of their own apply the moves that
+:meth:`VoxelHashGrid.remove` returns.
+
+The kernels are compiled by numba and cached on disk (``cache=True``); ``make`` compiles them
+once (:func:`warm_up`).
+"""
+
+from __future__ import annotations
+
+from typing import Tuple
+
+import numba
+import numpy as np
+
+from .types import Points
+
+_EMPTY, _USED, _TOMB = 0, 1, 2
+_P1, _P2, _P3 = 73856093, 19349669, 83492791      # Teschner et al. 2003's primes
+
+
+@numba.njit(cache=True, inline='always')
+def _hash(i, j, k, mask):
+    return ((i * _P1) ^ (j * _P2) ^ (k * _P3)) & mask
+
+
+@numba.njit(cache=True)
+def _find(coords, state, i, j, k, mask):
+    """Table slot of voxel (i, j, k), or -1."""
+    h = _hash(i, j, k, mask)
+    while True:
+        s = state[h]
+        if s == _EMPTY:
+            return -1
+        if s == _USED and coords[h, 0] == i and coords[h, 1] == j and coords[h, 2] == k:
+            return h
+        h = (h + 1) & mask
+
+
+@numba.njit(cache=True)
+def _find_or_add(coords, state, count, i, j, k, mask):
+    """Table slot of voxel (i, j, k), added (empty) if absent; (slot, 1 if added else 0)."""
+    h = _hash(i, j, k, mask)
+    tomb = -1
+    while True:
+        s = state[h]
+        if s == _EMPTY:
+            if tomb >= 0:
+                h = tomb
+            state[h] = _USED
+            coords[h, 0], coords[h, 1], coords[h, 2] = i, j, k
+            count[h] = 0
+            return h, 1
+        if s == _TOMB:
+            if tomb < 0:
+                tomb = h
+        elif coords[h, 0] == i and coords[h, 1] == j and coords[h, 2] == k:
+            return h, 0
+        h = (h + 1) & mask
+
+
+@numba.njit(cache=True)
+def _insert(new, inv_edge, coords, state, count, slots, points, pslot, ppos, birth, n, stamp,
+            mask):
+    """Append the points of ``new`` whose voxel has room; (accepted mask, new n, voxels added)."""
+    per = slots.shape[1]
+    accepted = np.zeros(new.shape[0], dtype=np.bool_)
+    added = 0
+    for r in range(new.shape[0]):
+        i = np.int64(np.floor(new[r, 0] * inv_edge))
+        j = np.int64(np.floor(new[r, 1] * inv_edge))
+        k = np.int64(np.floor(new[r, 2] * inv_edge))
+        h, a = _find_or_add(coords, state, count, i, j, k, mask)
+        added += a
+        c = count[h]
+        if c >= per:
+            continue
+        points[n, 0], points[n, 1], points[n, 2] = new[r, 0], new[r, 1], new[r, 2]
+        pslot[n], ppos[n], birth[n] = h, c, stamp
+        slots[h, c] = n
+        count[h] = c + 1
+        accepted[r] = True
+        n += 1
+    return accepted, n, added
+
+
+@numba.njit(cache=True)
+def _remove(remove, coords, state, count, slots, points, pslot, ppos, birth, n):
+    """Drop rows where ``remove``; returns (donor rows, hole rows, voxels emptied)."""
+    emptied = 0
+    for r in range(n):
+        if not remove[r]:
+            continue
+        h, p = pslot[r], ppos[r]
+        last = count[h] - 1
+        moved = slots[h, last]
+        slots[h, p] = moved
+        ppos[moved] = p
+        count[h] = last
+        if last == 0:
+            state[h] = _TOMB
+            emptied += 1
+    n_keep = n - int(remove[:n].sum())
+    holes = np.empty(n - n_keep, dtype=np.int64)
+    donors = np.empty(n - n_keep, dtype=np.int64)
+    m = 0
+    d = n - 1
+    for r in range(n_keep):
+        if not remove[r]:
+            continue
+        while remove[d]:
+            d -= 1
+        holes[m], donors[m] = r, d
+        m += 1
+        d -= 1
+    holes, donors = holes[:m], donors[:m]
+    for q in range(m):
+        r, s = holes[q], donors[q]
+        points[r, 0], points[r, 1], points[r, 2] = points[s, 0], points[s, 1], points[s, 2]
+        pslot[r], ppos[r], birth[r] = pslot[s], ppos[s], birth[s]
+        slots[pslot[r], ppos[r]] = r
+    return donors, holes, emptied
+
+
+@numba.njit(cache=True)
+def _rehash(coords, state, count, slots, new_coords, new_state, new_count, new_slots, pslot,
+            new_mask):
+    for h in range(state.shape[0]):
+        if state[h] != _USED:
+            continue
+        g, _ = _find_or_add(new_coords, new_state, new_count, coords[h, 0], coords[h, 1],
+                            coords[h, 2], new_mask)
+        c = count[h]
+        new_count[g] = c
+        for q in range(c):
+            new_slots[g, q] = slots[h, q]
+            pslot[slots[h, q]] = g
+
+
+@numba.njit(cache=True, inline='always')
+def _gap(x, lo, edge):
+    if x < lo:
+        return lo - x
+    if x > lo + edge:
+        return x - lo - edge
+    return 0.0
+
+
+@numba.njit(cache=True, inline='always')
+def _box_gap2(q, i, j, k, edge):
+    """Squared distance from q to the box of voxel (i, j, k)."""
+    a = _gap(q[0], i * edge, edge)
+    b = _gap(q[1], j * edge, edge)
+    c = _gap(q[2], k * edge, edge)
+    return a * a + b * b + c * c
+
+
+@numba.njit(cache=True)
+def _scan_voxel(q, h, count, slots, points, best, arg):
+    for p in range(count[h]):
+        row = slots[h, p]
+        dx = points[row, 0] - q[0]
+        dy = points[row, 1] - q[1]
+        dz = points[row, 2] - q[2]
+        d2 = dx * dx + dy * dy + dz * dz
+        if d2 <= best:
+            best, arg = d2, row
+    return best, arg
+
+
+@numba.njit(cache=True)
+def _nearest(queries, radius, edge, coords, state, count, slots, points, mask):
+    n = queries.shape[0]
+    dist = np.full(n, np.inf)
+    idx = np.full(n, -1, dtype=np.int64)
+    r2 = radius * radius
+    inv = 1.0 / edge
+    for qi in range(n):
+        q = queries[qi]
+        best, arg = r2, -1
+        # the query's own voxel first: its nearest point there prunes most neighbours
+        ci = np.int64(np.floor(q[0] * inv))
+        cj = np.int64(np.floor(q[1] * inv))
+        ck = np.int64(np.floor(q[2] * inv))
+        h = _find(coords, state, ci, cj, ck, mask)
+        if h >= 0:
+            best, arg = _scan_voxel(q, h, count, slots, points, best, arg)
+        i0 = np.int64(np.floor((q[0] - radius) * inv))
+        i1 = np.int64(np.floor((q[0] + radius) * inv))
+        j0 = np.int64(np.floor((q[1] - radius) * inv))
+        j1 = np.int64(np.floor((q[1] + radius) * inv))
+        k0 = np.int64(np.floor((q[2] - radius) * inv))
+        k1 = np.int64(np.floor((q[2] + radius) * inv))
+        for i in range(i0, i1 + 1):
+            for j in range(j0, j1 + 1):
+                for k in range(k0, k1 + 1):
+                    if (i == ci and j == cj and k == ck) or \
+                            _box_gap2(q, i, j, k, edge) > best:
+                        continue
+                    h = _find(coords, state, i, j, k, mask)
+                    if h >= 0:
+                        best, arg = _scan_voxel(q, h, count, slots, points, best, arg)
+        if arg >= 0:
+            dist[qi], idx[qi] = np.sqrt(best), arg
+    return dist, idx
+
+
+@numba.njit(cache=True)
+def _scan_voxel_k(q, h, count, slots, points, bd, bi, worst):
+    """Merge voxel h's points into the sorted k best (squared distances); the new worst."""
+    kk = bd.shape[0]
+    for p in range(count[h]):
+        row = slots[h, p]
+        dx = points[row, 0] - q[0]
+        dy = points[row, 1] - q[1]
+        dz = points[row, 2] - q[2]
+        d2 = dx * dx + dy * dy + dz * dz
+        if d2 > worst:
+            continue
+        m = kk - 1
+        while m > 0 and bd[m - 1] > d2:
+            bd[m], bi[m] = bd[m - 1], bi[m - 1]
+            m -= 1
+        bd[m], bi[m] = d2, row
+        if bi[kk - 1] >= 0:
+            worst = bd[kk - 1]
+    return worst
+
+
+@numba.njit(cache=True)
+def _knn(queries, kk, radius, edge, coords, state, count, slots, points, mask):
+    n = queries.shape[0]
+    dist = np.full((n, kk), np.inf)
+    idx = np.full((n, kk), -1, dtype=np.int64)
+    inv = 1.0 / edge
+    for qi in range(n):
+        q = queries[qi]
+        bd = dist[qi]
+        bi = idx[qi]
+        worst = radius * radius
+        ci = np.int64(np.floor(q[0] * inv))
+        cj = np.int64(np.floor(q[1] * inv))
+        ck = np.int64(np.floor(q[2] * inv))
+        h = _find(coords, state, ci, cj, ck, mask)
+        if h >= 0:
+            worst = _scan_voxel_k(q, h, count, slots, points, bd, bi, worst)
+        i0 = np.int64(np.floor((q[0] - radius) * inv))
+        i1 = np.int64(np.floor((q[0] + radius) * inv))
+        j0 = np.int64(np.floor((q[1] - radius) * inv))
+        j1 = np.int64(np.floor((q[1] + radius) * inv))
+        k0 = np.int64(np.floor((q[2] - radius) * inv))
+        k1 = np.int64(np.floor((q[2] + radius) * inv))
+        for i in range(i0, i1 + 1):
+            for j in range(j0, j1 + 1):
+                for k in range(k0, k1 + 1):
+                    if (i == ci and j == cj and k == ck) or \
+                            _box_gap2(q, i, j, k, edge) > worst:
+                        continue
+                    h = _find(coords, state, i, j, k, mask)
+                    if h >= 0:
+                        worst = _scan_voxel_k(q, h, count, slots, points, bd, bi, worst)
+        for m in range(kk):
+            if bi[m] >= 0:
+                bd[m] = np.sqrt(bd[m])
+    return dist, idx
+
+
+class VoxelHashGrid:
+    """
+    Points binned in voxels of edge ``edge`` [m], at most ``per_voxel`` each (first come).
+
+    ``points`` is the compact (N, 3) float64 view of the stored points; :meth:`nearest` and
+    :meth:`knn` search them exactly within a radius.
+    """
+
+    def __init__(self, edge: float, per_voxel: int, capacity: int = 4096) -> None:
+        if not edge > 0:
+            raise ValueError(f'voxel edge must be > 0 m, got {edge}')
+        if per_voxel < 1:
+            raise ValueError(f'per_voxel must be >= 1, got {per_voxel}')
+        self.edge = float(edge)
+        self.per_voxel = int(per_voxel)
+        self._n = 0
+        self._voxels = 0
+        self._tombs = 0
+        self._stamp = 0
+        cap = max(16, int(capacity))
+        self._points = np.zeros((cap, 3))
+        self._pslot = np.zeros(cap, dtype=np.int64)
+        self._ppos = np.zeros(cap, dtype=np.int64)
+        self._birth = np.zeros(cap, dtype=np.int64)
+        self._table(64)
+
+    def _table(self, size: int) -> None:
+        self._mask = size - 1
+        self._coords = np.zeros((size, 3), dtype=np.int64)
+        self._state = np.zeros(size, dtype=np.int8)
+        self._count = np.zeros(size, dtype=np.int64)
+        self._slots = np.zeros((size, self.per_voxel), dtype=np.int64)
+
+    def __len__(self) -> int:
+        return self._n
+
+    @property
+    def points(self) -> Points:
+        return self._points[:self._n]
+
+    @property
+    def birth(self) -> np.ndarray:
+        """Return the insertion batch of each row (0, 1, ...; one per :meth:`insert` call)."""
+        return self._birth[:self._n]
+
+    @property
+    def inserts(self) -> int:
+        """Count the :meth:`insert` calls so far (the next batch's ``birth``)."""
+        return self._stamp
+
+    @property
+    def num_voxels(self) -> int:
+        return self._voxels
+
+    def _reserve(self, rows: int, voxels: int) -> None:
+        need = self._n + rows
+        cap = self._points.shape[0]
+        if need > cap:
+            cap = max(need, 2 * cap)
+            for name in ('_points', '_pslot', '_ppos', '_birth'):
+                old = getattr(self, name)
+                new = np.zeros((cap,) + old.shape[1:], dtype=old.dtype)
+                new[:self._n] = old[:self._n]
+                setattr(self, name, new)
+        size = self._mask + 1
+        if 2 * (self._voxels + self._tombs + voxels) > size:
+            while 4 * (self._voxels + voxels) > size:     # load <= 1/4 after a rehash
+                size *= 2
+            old = (self._coords, self._state, self._count, self._slots)
+            self._table(size)
+            _rehash(*old, self._coords, self._state, self._count, self._slots, self._pslot,
+                    self._mask)
+            self._tombs = 0
+
+    def insert(self, points: Points) -> np.ndarray:
+        """Store the points whose voxel has room (in the given order); the accepted mask."""
+        p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        if not np.isfinite(p).all():
+            raise ValueError('VoxelHashGrid.insert: non-finite points')
+        self._reserve(p.shape[0], p.shape[0])
+        accepted, self._n, added = _insert(
+            p, 1.0 / self.edge, self._coords, self._state, self._count, self._slots,
+            self._points, self._pslot, self._ppos, self._birth, self._n, self._stamp,
+            self._mask)
+        self._voxels += added
+        self._stamp += 1
+        return accepted
+
+    def remove(self, mask: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """
+        Drop the rows where ``mask`` (length ``len(self)``).
+
+        Returns (donors, holes): row ``donors[i]`` now lives at row ``holes[i]``; apply the same
+        moves to per-row data of your own (``data[holes] = data[donors]``), then truncate it
+        to the new ``len(self)``.
+        """
+        m = np.asarray(mask, dtype=bool)
+        if m.shape != (self._n,):
+            raise ValueError(f'remove mask has shape {m.shape}, need ({self._n},)')
+        if not m.any():
+            e = np.zeros(0, dtype=np.int64)
+            return e, e
+        donors, holes, emptied = _remove(m, self._coords, self._state, self._count,
+                                         self._slots, self._points, self._pslot, self._ppos,
+                                         self._birth, self._n)
+        self._n -= int(m.sum())
+        self._voxels -= emptied
+        self._tombs += emptied
+        return donors, holes
+
+    def clear(self) -> None:
+        self._n = self._voxels = self._tombs = 0
+        self._table(64)
+
+    def nearest(self, queries: Points, max_distance: float) -> Tuple[np.ndarray, np.ndarray]:
+        """Distance and row of each query's nearest point within ``max_distance`` (inf, -1)."""
+        q = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
+        r = self._radius(max_distance)
+        return _nearest(q, r, self.edge, self._coords, self._state, self._count, self._slots,
+                        self._points, self._mask)
+
+    def knn(self, queries: Points, k: int, max_distance: float
+            ) -> Tuple[np.ndarray, np.ndarray]:
+        """(N, k) distances (ascending) and rows of the k nearest within ``max_distance``."""
+        q = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
+        return _knn(q, int(k), self._radius(max_distance), self.edge, self._coords,
+                    self._state, self._count, self._slots, self._points, self._mask)
+
+    def _radius(self, max_distance: float) -> float:
+        r = float(max_distance)
+        if not r > 0:
+            raise ValueError(f'search radius must be > 0 m, got {max_distance}')
+        if not np.isfinite(r):
+            raise ValueError('a voxel hash grid searches within a finite radius')
+        return r
+
+
+def warm_up() -> None:
+    """Compile (or load from the disk cache) every kernel of this module."""
+    g = VoxelHashGrid(1.0, 2, capacity=16)
+    g.insert(np.array([[0.1, 0.2, 0.3], [0.4, 0.5, 0.6], [2.0, 2.0, 2.0], [0.3, 0.3, 0.3]]))
+    g.nearest(np.zeros((1, 3)), 1.0)
+    g.knn(np.zeros((1, 3)), 2, 1.0)
+    g.remove(np.array([True, False, False]))
+    g.insert(np.random.default_rng(0).uniform(-40, 40, (200, 3)))

@@ -1,0 +1,94 @@
+"""The voxel hash grid against a k-d tree (the slow reference), through inserts and removals."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from rangereg_ros.core.matching import TargetLevel
+from rangereg_ros.core.voxel_hash import VoxelHashGrid
+from scipy.spatial import cKDTree
+
+
+@pytest.fixture(scope='module')
+def churned():
+    """Build a grid by 25 rounds of inserting a slab of points and dropping 5 % of all."""
+    rng = np.random.default_rng(7)
+    g = VoxelHashGrid(0.8, 6, capacity=16)
+    for _ in range(25):
+        g.insert(rng.uniform(-12, 12, (1500, 3)) * [1.0, 1.0, 0.2])
+        g.remove(rng.random(len(g)) < 0.05)
+    return g, rng
+
+
+def test_each_voxel_keeps_at_most_per_voxel_points(churned):
+    g, _ = churned
+    _, counts = np.unique(np.floor(g.points / 0.8).astype(np.int64), axis=0, return_counts=True)
+    assert counts.max() <= 6 and counts.shape[0] == g.num_voxels
+    assert len(g) == g.points.shape[0] > 5000
+
+
+@pytest.mark.parametrize('radius', [0.3, 0.8, 2.0])
+def test_nearest_is_exact_within_the_radius(churned, radius):
+    g, rng = churned
+    q = rng.uniform(-13, 13, (4000, 3)) * [1.0, 1.0, 0.3]
+    d, j = g.nearest(q, radius)
+    d_ref, j_ref = cKDTree(g.points).query(q, distance_upper_bound=radius)
+    hit = np.isfinite(d_ref)
+    assert 0.1 < hit.mean() < 1.0
+    assert np.array_equal(np.isfinite(d), hit) and np.all(j[~hit] == -1)
+    assert np.allclose(d[hit], d_ref[hit], atol=1e-12)
+    assert np.allclose(np.linalg.norm(g.points[j[hit]] - q[hit], axis=1), d[hit], atol=1e-12)
+
+
+def test_knn_matches_the_tree_within_the_radius(churned):
+    g, rng = churned
+    q = g.points[rng.choice(len(g), 1500, replace=False)]
+    d, j = g.knn(q, 8, 1.0)
+    d_ref, _ = cKDTree(g.points).query(q, k=8, distance_upper_bound=1.0)
+    assert np.array_equal(np.isfinite(d), np.isfinite(d_ref))
+    ok = np.isfinite(d_ref)
+    assert np.allclose(d[ok], d_ref[ok], atol=1e-12) and np.all(j[~ok] == -1)
+    assert np.all(np.diff(np.where(ok, d, np.inf), axis=1)[ok[:, 1:]] >= 0)
+
+
+def test_remove_reports_the_row_moves_for_callers_data():
+    rng = np.random.default_rng(3)
+    g = VoxelHashGrid(1.0, 50)
+    pts = rng.uniform(-5, 5, (300, 3))
+    assert g.insert(pts).all()
+    tags = np.arange(300)                        # per-row data of a caller
+    drop = rng.random(300) < 0.4
+    donors, holes = g.remove(drop)
+    tags[holes] = tags[donors]
+    tags = tags[:len(g)]
+    assert len(g) == 300 - drop.sum()
+    assert np.array_equal(g.points, pts[tags]) and not drop[tags].any()
+    assert np.array_equal(np.sort(tags), np.flatnonzero(~drop))
+    # queries still find every kept point at distance 0
+    d, j = g.nearest(pts[~drop], 0.5)
+    assert np.all(d == 0.0) and np.array_equal(np.sort(tags[j]), np.flatnonzero(~drop))
+
+
+def test_a_target_level_answers_through_the_given_index(churned):
+    g, rng = churned
+    level = TargetLevel(g.points, index=g)
+    q = rng.uniform(-12, 12, (500, 3)) * [1.0, 1.0, 0.2]
+    d, j = level.nearest(q, 0.8)
+    d_ref, _ = level.tree.query(q, distance_upper_bound=0.8)
+    assert np.array_equal(np.isfinite(d), np.isfinite(d_ref))
+    assert np.allclose(d[np.isfinite(d)], d_ref[np.isfinite(d)])
+
+
+def test_bad_input_is_refused_with_the_reason():
+    g = VoxelHashGrid(0.5, 4)
+    with pytest.raises(ValueError, match='non-finite'):
+        g.insert(np.array([[0.0, np.nan, 1.0]]))
+    g.insert(np.zeros((3, 3)))
+    with pytest.raises(ValueError, match='finite radius'):
+        g.nearest(np.zeros((1, 3)), np.inf)
+    with pytest.raises(ValueError, match='> 0'):
+        g.knn(np.zeros((1, 3)), 2, 0.0)
+    with pytest.raises(ValueError, match=r'shape \(2,\), need \(3,\)'):
+        g.remove(np.zeros(2, dtype=bool))
+    with pytest.raises(ValueError, match='edge'):
+        VoxelHashGrid(0.0, 4)
