@@ -67,11 +67,17 @@ def test_nonrigid_large_bend_recovered():
     b = _sheet(rng, 1200)
     a = _bend(_sheet(rng, 1200), np.pi)
     gt = _bend(b, np.pi)
-    est = NonrigidMotion(max_centres=100).fit(b, a)
+    # the start from the coarse soft-assignment field (kept whenever it ends nearer the
+    # after-surface than the start from no motion)
+    est = NonrigidMotion(max_centres=100, soft_preference=1.0).fit(b, a)
     err = np.linalg.norm(est.result_.moved - gt, axis=1).mean()
     none = np.linalg.norm(b - gt, axis=1).mean()
-    # no motion 0.26 m; pycpd about 0.04 m on the 2000-point bench
-    assert err < 0.04 and err < 0.15 * none, (err, none, est.start_)
+    # closest points from no motion alone settle in a squeezed local minimum
+    plain = NonrigidMotion(max_centres=100, soft_stage=False).fit(b, a)
+    err_plain = np.linalg.norm(plain.result_.moved - gt, axis=1).mean()
+    # no motion 0.25 m; pycpd about 0.04 m on the 2000-point bench
+    assert est.start_ == 'soft'
+    assert err < 0.03 and err < 0.6 * err_plain, (err, err_plain, none)
     assert est.stretch_ is not None and est.stretch_ < 0.08    # bending: held isometric
 
 
@@ -82,11 +88,41 @@ def test_nonrigid_stretch_detected_and_not_held_isometric():
     a0 = _sheet(rng, 1000)
     a = _bend(a0 * [1.4, 1.0, 1.0], np.radians(90)) * 1.0
     gt = _bend(b * [1.4, 1.0, 1.0], np.radians(90))
-    est = NonrigidMotion(max_centres=100).fit(b, a)
+    est = NonrigidMotion(max_centres=80).fit(b, a)
     assert est.stretch_ > 0.08
     err = np.linalg.norm(est.result_.moved - gt, axis=1).mean()
-    held = NonrigidMotion(max_centres=100, dilation_target='isometric').fit(b, a)
+    held = NonrigidMotion(max_centres=80, dilation_target='isometric').fit(b, a)
     err_held = np.linalg.norm(held.result_.moved - gt, axis=1).mean()
     assert err < 0.15 * np.linalg.norm(b - gt, axis=1).mean(), (err, err_held)
     assert err <= err_held + 1e-9, (err, err_held)
     assert abs(np.median(est.result_.dilation) - 1.4) < 0.15
+
+
+def test_nonrigid_localised_motion_does_not_slide_the_rest():
+    """A bump on part of an unevenly sampled surface: the still part must not slide."""
+    rng = np.random.default_rng(4)
+
+    def surf(n, uneven):
+        x = 2.0 * np.sqrt(rng.uniform(0, 1, n)) - 1.0 if uneven else rng.uniform(-1, 1, n)
+        y = rng.uniform(-1, 1, n)
+        return np.c_[x, y, 0.2 * np.sin(2 * x) * np.cos(2 * y)]
+
+    def bump(p):
+        w = np.exp(-np.sum((p[:, :2] - [0.5, 0.0]) ** 2, axis=1) / (2 * 0.2 ** 2))
+        return p + 0.08 * w[:, None] * np.array([0.0, 0.0, 1.0])
+
+    b = surf(1200, False)
+    a = bump(surf(1200, True))
+    gt = bump(b)
+    still = np.linalg.norm(gt - b, axis=1) < 1e-3
+    kw = dict(max_centres=80, iterations=24)
+    est = NonrigidMotion(**kw).fit(b, a)
+    free = NonrigidMotion(coarse_tangential=0.0, **kw).fit(b, a)
+    slide = np.linalg.norm(est.result_.displacement[still], axis=1).mean()
+    slide_free = np.linalg.norm(free.result_.displacement[still], axis=1).mean()
+    assert slide < 0.7 * slide_free, (slide, slide_free)
+    e = np.linalg.norm(est.result_.moved - gt, axis=1).mean()
+    e_free = np.linalg.norm(free.result_.moved - gt, axis=1).mean()
+    # better than the free field, though still not below no motion (0.0055): the sampling
+    # bias of the moving part remains (see the README's limitations)
+    assert e < e_free, (e, e_free)

@@ -161,6 +161,15 @@ class MotionConfig:
     tangential_levels: int = field(default=1, metadata={
         'doc': 'the tangential penalty skips this many of the coarsest levels',
         'range': (0, 6)})
+    coarse_tangential: float = field(default=1.0, metadata={
+        'doc': 'factor on tangential_weight for the levels the tangential penalty skips '
+               '(tangential_levels), applied only where the surfaces already coincide '
+               '(see still_factor)', 'range': (0.0, None)})
+    still_factor: float = field(default=0.75, metadata={
+        'doc': 'a point is still where its neighbourhood\'s zero-motion point-to-plane distance '
+               'is within about this multiple of that between neighbouring samples of the '
+               'after-surface (median)',
+        'range': (0.1, 100.0)})
     normal_weight: float = field(default=0.05, metadata={
         'doc': 'weight of the normal relationship n_after . (r + J r) = 0',
         'range': (0.0, None)})
@@ -190,9 +199,12 @@ class MotionConfig:
         'doc': 'the coarse stage runs when the RMS closest-point gap between the surfaces '
                'exceeds this many sample spacings (nearer surfaces: closest points are right)',
         'range': (0.0, None)})
-    soft_preference: float = field(default=0.25, metadata={
+    soft_preference: float = field(default=0.15, metadata={
         'doc': 'keep the coarse start when its final symmetric point-to-plane distance is '
                'below this fraction of that of the start from no motion', 'range': (0.0, 1.0)})
+    soft_tangential: float = field(default=1.0, metadata={
+        'doc': 'factor on tangential_weight for the fine levels started from the coarse '
+               'field', 'range': (0.0, None)})
     soft_points: int = field(default=1000, metadata={
         'doc': 'points per surface in the coarse soft-assignment stage (random subset)',
         'range': (20, 20000)})
@@ -601,9 +613,11 @@ class NonrigidMotion:
                                   cfg.plane_weight * wr)
                     # Tangential sliding of this level's increment (found correspondences only:
                     # given pairs do constrain the tangential motion).
-                    if tan_weight > 0 and li >= cfg.tangential_levels and pairs is None:
+                    w_tan = tan_weight * (1.0 if li >= cfg.tangential_levels
+                                          else cfg.coarse_tangential * still)
+                    if np.any(w_tan > 0) and pairs is None:
                         for r in tans:
-                            _add_kron(H, rhs, [(Bb, r)], np.zeros(Bb.shape[0]), tan_weight * wk)
+                            _add_kron(H, rhs, [(Bb, r)], np.zeros(Bb.shape[0]), w_tan * wk)
                     # Smoothness (RKHS norm of this level's weights) and a tiny ridge.
                     H4 = H.reshape(K, dim, K, dim)
                     for a in range(dim):
@@ -635,6 +649,27 @@ class NonrigidMotion:
                 converged = level_converged
             return out_levels, fixed, converged, total, hist
 
+        # Where the surfaces already coincide (the zero-motion point-to-plane distance,
+        # averaged over the neighbours, within that between neighbouring samples of the
+        # after-surface itself) the data do not demand any motion: the coarse levels'
+        # tangential motion is penalised there (``still`` ~ 1), so a localised motion (a
+        # smile) does not drag the rest of an unevenly sampled surface sideways, while
+        # moving regions keep their freedom. Surfaces only (a curve has no such term).
+        still = np.zeros(pb.shape[0])
+        if cfg.coarse_tangential > 0 and pairs is None and dim == 3:
+            _, q0 = a_tree.query(pb)
+            n0, _ = after_frames(q0)
+            d0 = np.abs(np.einsum('ni,ni->n', pb - an[q0], n0))
+            _, nb_idx = cKDTree(pb).query(pb, k=min(2 * kk, pb.shape[0]))
+            d0 = d0[nb_idx].mean(axis=1)
+            # the same distance between two independent samples of the after-surface
+            # itself (noise and curvature over a sample spacing)
+            own = fit_a[:1000]
+            q1 = a_tree.query(an[own], k=2)[1][:, 1]
+            n1, _ = after_frames(q1)
+            noise = np.abs(np.einsum('ni,ni->n', an[own] - an[q1], n1))
+            tau = max(cfg.still_factor * float(np.median(noise)), 1e-12)
+            still = np.exp(-0.5 * (d0 / tau) ** 2)
         history: List[Dict[str, Any]] = []
         zero_fixed = [np.zeros_like(pb) for _ in range(1 + len(tans))]
         self.stretch_ = None
@@ -670,7 +705,8 @@ class NonrigidMotion:
             else:
                 starts.append(('zero', [], zero_fixed, cfg.dilation_weight,
                                cfg.tangential_weight, None))
-            starts.insert(0, ('soft', [level], soft_fixed, dil_w, tan_w, prior))
+            starts.insert(0, ('soft', [level], soft_fixed, dil_w,
+                              tan_w * cfg.soft_tangential, prior))
         else:
             starts.append(('zero', [], zero_fixed, cfg.dilation_weight, cfg.tangential_weight,
                            None))
