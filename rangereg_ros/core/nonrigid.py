@@ -218,7 +218,7 @@ class MotionConfig:
         'range': (0.0, None)})
     soft_outlier: float = field(default=0.05, metadata={
         'doc': 'uniform outlier weight of the coarse stage (CPD w)', 'range': (0.0, 0.99)})
-    soft_iterations: int = field(default=80, metadata={
+    soft_iterations: int = field(default=40, metadata={
         'doc': 'EM iterations of the coarse stage', 'range': (1, 1000)})
     exact_factor: float = field(default=0.2, metadata={
         'doc': 'skip the fine levels when the coarse stage\'s final sigma is below this '
@@ -533,15 +533,17 @@ class NonrigidMotion:
         b_floor = cfg.soft_width ** 2 * float(np.mean(db[:, 1] ** 2))
         n_iter = cfg.iterations if pairs is None else min(cfg.iterations, 10)
 
-        def fine(init_levels, fixed, dil_weight, tan_weight, delta_prior, start):
-            """Fine levels from ``init_levels`` (closest points, both ways)."""
+        def fine(init_levels, fixed, dil_weight, tan_weight, delta_prior, start,
+                 first=0, last=None, it0=0):
+            """Fine levels ``first:last`` from ``init_levels`` (closest points, both ways)."""
             out_levels = list(init_levels)
             converged = False
             per_level = max(1, -(-n_iter // max(len(levels), 1)))
             anneal = -(-cfg.anneal_iterations // max(len(levels), 1))
             total = 0
             hist: List[Dict[str, Any]] = []
-            for li, (m, sn) in enumerate(levels):
+            for li in range(first, len(levels) if last is None else last):
+                m, sn = levels[li]
                 cn = bn[order[:m]]
                 affine = cfg.affine and li == 0
                 K = m + ((dim + 1) if affine else 0)
@@ -633,7 +635,7 @@ class NonrigidMotion:
                     prev = moved_new
                     rms = float(np.sqrt(np.mean(d[keep] ** 2)))
                     total += 1
-                    info = {'iteration': total, 'iterations': per_level * len(levels),
+                    info = {'iteration': it0 + total, 'iterations': per_level * len(levels),
                             'level': li + 1, 'levels': len(levels), 'sigma': sn * scale,
                             'rms': rms * scale, 'smoothness': lam, 'moved': step * scale,
                             'inliers': int(keep.sum()), 'start': start,
@@ -711,13 +713,16 @@ class NonrigidMotion:
             starts.append(('zero', [], zero_fixed, cfg.dilation_weight, cfg.tangential_weight,
                            None))
         self.fine_levels_ = len(levels)
+        # With two starts, both run the coarser levels (few centres, cheap) and only the
+        # chosen one the finest.
         results = {}
+        split = max(len(levels) - 1, 1) if len(starts) > 1 else len(levels)
         for start, init, fixed0, dil_w, tan_w, prior in starts:
-            out = fine(init, fixed0, dil_w, tan_w, prior, start)
+            out = fine(init, fixed0, dil_w, tan_w, prior, start, 0, split)
             d_out = (_symmetric_plane_distance(pb, fb, out[1], a_tree, an, fit_a, after_frames)
                      if len(starts) > 1 else 0.0)
             history.append({'start': start, 'distance': d_out * scale})
-            results[start] = (d_out, out)
+            results[start] = (d_out, out, (dil_w, tan_w, prior))
         # The soft assignment of independent samplings is biased along the surface (the
         # shrinking of CPD's mixture), so its start is kept only where the fine levels from
         # no motion clearly failed to reach the after-surface (a squeezed local minimum), or
@@ -730,6 +735,12 @@ class NonrigidMotion:
             self.start_ = 'soft'
         self._levels, fixed, converged, total, hist = results[self.start_][1]
         history.extend(hist)
+        if split < len(levels):
+            dil_w, tan_w, prior = results[self.start_][2]
+            self._levels, fixed, converged, more, hist = fine(
+                self._levels, fixed, dil_w, tan_w, prior, self.start_, split, it0=total)
+            total += more
+            history.extend(hist)
         self.zero_motion_ = False
         if cfg.zero_motion_check and pairs is None:
             zero = [np.zeros_like(pb)] * (1 + len(tans))
