@@ -29,7 +29,6 @@
       max_points: 300000
       max_range: 100.0
       rebuild_fraction: 0.1
-      refeature_after: 0
     path:
       max_length: 5000
     save_map:

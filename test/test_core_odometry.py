@@ -93,9 +93,10 @@ def test_lidar_preset_tracks_a_simulated_sequence(indoor):
         res = pipe.process(sc.points, sc.stamp)
         dt, dr = transform_error(res.T_odom_sensor, poses[sc.index])
         assert dt < 0.03 and np.degrees(dr) < 0.5, (sc.index, dt, np.degrees(dr))
-        # the target is the map as it is now, searched through the map's own grid
+        # the target is the map, searched through the map's own grid as of its last renewal
         level = pipe._target.levels[0]
-        assert level.index is pipe.map.grid and len(level) == len(pipe.map)
+        assert level.index.grid is pipe.map.grid and len(level) == len(pipe.map)
+        assert level.index.max_birth == pipe._target_birth <= pipe.map.grid.inserts - 1
         assert pipe.map.num_pending < 0.01 * len(pipe.map)
         if not res.first:
             # the scan was thinned once, and its registered rows index the filtered scan
@@ -112,6 +113,27 @@ def test_no_k_d_tree_is_built_over_the_incremental_map(indoor):
     for sc in scans[:4]:
         pipe.process(sc.points, sc.stamp)
         assert pipe._target.levels[0]._tree is None
+
+
+def test_the_incremental_target_shows_the_map_as_of_its_last_renewal(indoor):
+    scans, _ = indoor
+    every = lidar_pipeline(**{'local_map.rebuild_fraction': 0.0})
+    lazy = lidar_pipeline(**{'local_map.rebuild_fraction': 0.5})
+    renewed = {'every': 0, 'lazy': 0}
+    for sc in scans[:6]:
+        for name, pipe in (('every', every), ('lazy', lazy)):
+            before = pipe._target_birth
+            pipe.process(sc.points, sc.stamp)
+            renewed[name] += pipe._target_birth != before
+    assert renewed['every'] == 6 and 1 <= renewed['lazy'] < 6
+    # the points inserted after the renewal are in the map but not found by the target
+    grid, limit = lazy.map.grid, lazy._target_birth
+    late = grid.birth > limit
+    assert late.any() and lazy._target.levels[0].index.max_birth == limit
+    d, j = lazy._target.levels[0].nearest(grid.points[late], 0.05)
+    assert not np.any(np.isin(j[np.isfinite(d)], np.flatnonzero(late)))
+    d, j = grid.nearest(grid.points[late], 0.05)
+    assert np.all(d == 0.0)
 
 
 def test_a_sampled_map_target_is_rebuilt_only_after_enough_map_changes(indoor):
@@ -168,24 +190,3 @@ def test_reconfigure_keeps_the_map_and_refeatures_it(indoor):
     assert not pipe.incremental and len(pipe.map) == n
     res = pipe.process(scans[5].points, scans[5].stamp)
     assert transform_error(invert(poses[5]) @ res.T_odom_sensor, np.eye(4))[0] < 0.03
-
-
-@pytest.mark.parametrize('again', [0, 2])
-def test_map_points_are_featured_again_once_later_scans_fill_their_neighbourhood(rng, again):
-    cfg = LocalMapConfig(voxel_size=0.5, points_per_voxel=50, refeature_after=again)
-    vm = VoxelMap(cfg, keep_features=True)
-    x = np.arange(0.0, 4.0, 0.25) + 0.1
-    line = np.column_stack([x, np.zeros_like(x), rng.normal(0, 0.01, x.shape)])
-    vm.update(line, np.array([2.0, 0.0, 2.0]))
-    # a one-ring strip: its PCA normal is across the strip, not the surface's
-    assert np.all(np.abs(vm.features().normals[:, 1]) > 0.9)
-    for _ in range(2):
-        plane = np.column_stack([rng.uniform(0, 4, (800, 2)) - [0, 2], np.zeros(800)])
-        vm.update(plane, np.array([2.0, 0.0, 2.0]))
-    strip = np.abs(vm.points[:, 1]) < 1e-12
-    assert strip.sum() == x.shape[0]
-    nz = np.abs(vm.features().normals[strip, 2])
-    if again:
-        assert np.all(nz > 0.95)           # now the floor's normal
-    else:
-        assert np.all(nz < 0.5)            # kept from the strip alone

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from rangereg_ros.core.matching import TargetLevel
-from rangereg_ros.core.voxel_hash import VoxelHashGrid
+from rangereg_ros.core.voxel_hash import GridView, VoxelHashGrid
 from scipy.spatial import cKDTree
 
 
@@ -77,6 +77,17 @@ def test_a_target_level_answers_through_the_given_index(churned):
     d_ref, _ = level.tree.query(q, distance_upper_bound=0.8)
     assert np.array_equal(np.isfinite(d), np.isfinite(d_ref))
     assert np.allclose(d[np.isfinite(d)], d_ref[np.isfinite(d)])
+
+
+def test_a_view_hides_the_points_of_later_insertions():
+    g = VoxelHashGrid(1.0, 10)
+    g.insert(np.array([[0.2, 0.2, 0.2]]))
+    g.insert(np.array([[0.25, 0.2, 0.2]]))            # nearer the query, but later
+    q = np.array([[0.3, 0.2, 0.2]])
+    assert g.nearest(q, 0.5)[1][0] == 1
+    d, j = GridView(g, 0).nearest(q, 0.5)
+    assert j[0] == 0 and np.isclose(d[0], 0.1)
+    assert GridView(g, 1).nearest(q, 0.5)[1][0] == 1
 
 
 def test_bad_input_is_refused_with_the_reason():

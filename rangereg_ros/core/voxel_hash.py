@@ -169,9 +169,11 @@ def _box_gap2(q, i, j, k, edge):
 
 
 @numba.njit(cache=True)
-def _scan_voxel(q, h, count, slots, points, best, arg):
+def _scan_voxel(q, h, count, slots, points, best, arg, birth, max_birth):
     for p in range(count[h]):
         row = slots[h, p]
+        if birth[row] > max_birth:
+            continue
         dx = points[row, 0] - q[0]
         dy = points[row, 1] - q[1]
         dz = points[row, 2] - q[2]
@@ -182,7 +184,8 @@ def _scan_voxel(q, h, count, slots, points, best, arg):
 
 
 @numba.njit(cache=True)
-def _nearest(queries, radius, edge, coords, state, count, slots, points, mask):
+def _nearest(queries, radius, edge, coords, state, count, slots, points, mask, birth,
+             max_birth):
     n = queries.shape[0]
     dist = np.full(n, np.inf)
     idx = np.full(n, -1, dtype=np.int64)
@@ -197,7 +200,7 @@ def _nearest(queries, radius, edge, coords, state, count, slots, points, mask):
         ck = np.int64(np.floor(q[2] * inv))
         h = _find(coords, state, ci, cj, ck, mask)
         if h >= 0:
-            best, arg = _scan_voxel(q, h, count, slots, points, best, arg)
+            best, arg = _scan_voxel(q, h, count, slots, points, best, arg, birth, max_birth)
         i0 = np.int64(np.floor((q[0] - radius) * inv))
         i1 = np.int64(np.floor((q[0] + radius) * inv))
         j0 = np.int64(np.floor((q[1] - radius) * inv))
@@ -212,7 +215,8 @@ def _nearest(queries, radius, edge, coords, state, count, slots, points, mask):
                         continue
                     h = _find(coords, state, i, j, k, mask)
                     if h >= 0:
-                        best, arg = _scan_voxel(q, h, count, slots, points, best, arg)
+                        best, arg = _scan_voxel(q, h, count, slots, points, best, arg,
+                                                birth, max_birth)
         if arg >= 0:
             dist[qi], idx[qi] = np.sqrt(best), arg
     return dist, idx
@@ -392,12 +396,19 @@ class VoxelHashGrid:
         self._n = self._voxels = self._tombs = 0
         self._table(64)
 
-    def nearest(self, queries: Points, max_distance: float) -> Tuple[np.ndarray, np.ndarray]:
-        """Distance and row of each query's nearest point within ``max_distance`` (inf, -1)."""
+    def nearest(self, queries: Points, max_distance: float, max_birth: int = -1
+                ) -> Tuple[np.ndarray, np.ndarray]:
+        """
+        Distance and row of each query's nearest point within ``max_distance`` (inf, -1).
+
+        ``max_birth`` >= 0 searches only the points inserted by that :meth:`insert` call or
+        earlier (:attr:`birth`).
+        """
         q = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
         r = self._radius(max_distance)
+        limit = np.int64(max_birth if max_birth >= 0 else np.iinfo(np.int64).max)
         return _nearest(q, r, self.edge, self._coords, self._state, self._count, self._slots,
-                        self._points, self._mask)
+                        self._points, self._mask, self._birth, limit)
 
     def knn(self, queries: Points, k: int, max_distance: float
             ) -> Tuple[np.ndarray, np.ndarray]:
@@ -413,6 +424,23 @@ class VoxelHashGrid:
         if not np.isfinite(r):
             raise ValueError('a voxel hash grid searches within a finite radius')
         return r
+
+
+class GridView:
+    """
+    A grid as of one of its insertions: nearest-neighbour queries see no later points.
+
+    Rows keep their numbering in the grid (removals are seen at once), so ``points`` of a
+    target built over this view must be the grid's current :attr:`VoxelHashGrid.points`.
+    """
+
+    def __init__(self, grid: VoxelHashGrid, max_birth: int = -1) -> None:
+        self.grid = grid
+        self.max_birth = int(max_birth)
+
+    def nearest(self, queries: Points, max_distance: float) -> Tuple[np.ndarray, np.ndarray]:
+        """Answer as :meth:`VoxelHashGrid.nearest`, for the points up to ``max_birth``."""
+        return self.grid.nearest(queries, max_distance, self.max_birth)
 
 
 def warm_up() -> None:

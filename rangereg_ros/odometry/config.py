@@ -82,10 +82,6 @@ class LocalMapConfig:
                'pipeline; the incremental LiDAR map is searched in place and never rebuilt) '
                'are rebuilt when the points added or removed since the last rebuild exceed '
                'this fraction of it; 0 rebuilds after every scan', 'range': (0.0, 1.0)})
-    refeature_after: int = field(default=0, metadata={
-        'doc': 'map point features (normals, GICP covariances) are computed when a point '
-               'enters the map and once more this many scans later, when later scans have '
-               'filled its neighbourhood; 0: only once', 'range': (0, 1000)})
 
 
 @dataclass(frozen=True)

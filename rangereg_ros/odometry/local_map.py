@@ -33,14 +33,13 @@ class VoxelMap:
     With ``keep_features`` the map also keeps local surface features (normal, curvature,
     neighbourhood covariance and its eigenvalues) per point, computed once, when the point
     enters the map, from its ``feature_k`` nearest map points within two voxel edges
-    (:meth:`compute_pending_features`), and once more ``refeature_after`` scans later: the
-    plane-like GICP covariances (Segal, Haehnel and Thrun 2009, Sec. III.B) of a map point
-    depend only on its neighbourhood, which changes little once a few scans have seen it,
-    so the target is not re-featured every scan. (A neighbourhood from the one scan that
-    brought a point is often a strip of one or two rings, whose plane is poorly defined;
-    the second estimate sees the following scans too.) Points with fewer than three
-    neighbours there stay pending (zero features: an isotropic GICP covariance) until some
-    arrive.
+    (:meth:`compute_pending_features`): the plane-like GICP covariances (Segal, Haehnel and
+    Thrun 2009, Sec. III.B) of a map point depend only on its neighbourhood, which changes
+    little once the point is in the map, so the target is not re-featured every scan.
+    (Featuring each point once more two scans later, when following scans have filled its
+    neighbourhood, gave no gain: 0.313 vs 0.296 % mean drift over 12 simulated sequences.)
+    Points with fewer than three neighbours there stay pending (zero features: an isotropic
+    GICP covariance) until some arrive.
     """
 
     def __init__(self, config: LocalMapConfig, keep_features: bool = False,
@@ -122,9 +121,6 @@ class VoxelMap:
                 self._feat[holes] = self._feat[donors]
                 self._pending_rows[holes] = self._pending_rows[donors]
         if self.keep_features:
-            again = cfg.refeature_after
-            if again > 0:        # once more, now that later scans have filled the neighbourhood
-                self._pending_rows[:len(self)] |= self.grid.birth == self.grid.inserts - 1 - again
             self.compute_pending_features(origin)
         return added, removed
 
