@@ -9,10 +9,16 @@ and rotation). The wheels drift (the Intel log's raw odometry turns about 0.15 d
 scan too far), so agreement is a sanity check against gross matcher failures, not an error:
 look at the written top views (``--plots DIR``) to judge the maps.
 
+planar_2d searches every scan with the correlative scan matcher (``correlative.mode:
+always``, core/correlative.py); ``--baseline`` adds the rows without it
+(``correlative.mode=off``), and ``--set KEY=VALUE`` overrides any pipeline or registration
+parameter for all rows. Both wall-clock and CPU milliseconds per scan are printed: on a shared
+machine the CPU time is the one to compare.
+
 Simulator (indoor scene, 2-D laser, 0.25 degree beams over 270 degrees, ground truth): final
 and maximum position error and maximum heading error of the same pipeline.
 
-    python bench/laser_2d.py [--limit 3000] [--plots bench/laser_2d]
+    python bench/laser_2d.py [--limit 3000] [--plots bench/laser_2d] [--baseline]
 """
 
 from __future__ import annotations
@@ -52,36 +58,60 @@ def wheel_agreement(poses: np.ndarray, wheel: np.ndarray, stamps: np.ndarray,
             np.degrees(np.abs(np.arctan2(E[:, 1, 0], E[:, 0, 0]))))
 
 
-def real_log(name: str, limit: int, use_wheels: bool, plots: Path = None) -> str:
+def real_log(name: str, limit: int, use_wheels: bool, plots: Path = None,
+             overrides: dict = None, label: str = '') -> str:
     path = DATA / 'radish_2d_laser' / f'{name}.clf.bz2'
-    configs = node_configs(LASER_PRESET)
+    configs = node_configs(LASER_PRESET, overrides or None)
     total, scans = open_input(path, on_skip=lambda m: None)
     collect = MapCollector()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     run = run_pipeline(scans, configs, limit=limit, use_odometry=use_wheels,
                        on_skip=lambda m: None, on_scan=collect)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     poses, stamps = np.array(run.poses), np.array(run.stamps)
     wheel = np.array(collect.wheel)
     et, er = wheel_agreement(poses, wheel, stamps)
-    tag = 'wheel prior' if use_wheels else 'no wheels'
+    tag = ('wheel prior' if use_wheels else 'no wheels') + (f', {label}' if label else '')
     if plots is not None:
         plots.mkdir(parents=True, exist_ok=True)
         wheel_odom = np.einsum('ij,njk->nik', poses[0] @ invert(wheel[0]), wheel)
-        out = plots / f'{name}_{"wheel" if use_wheels else "cv"}.png'
-        plot_map(str(out), collect.cloud(), [('laser odometry', poses),
-                                             ('wheel odometry', wheel_odom)],
+        suffix = ('wheel' if use_wheels else 'cv') + (f'_{label}'.replace(' ', '_')
+                                                      if label else '')
+        plot_map(str(plots / f'{name}_{suffix}.png'), collect.cloud(),
+                 [('laser odometry', poses), ('wheel odometry', wheel_odom)],
                  f'{name}: {len(poses)} scans, planar_2d, {tag}')
-    return (f'{name:10s} {tag:12s} {len(poses):5d}/{run.total_input:<5d} '
-            f'{1000 * wall / max(1, run.total_input):7.1f}   '
+    n = max(1, run.total_input)
+    return (f'{name:10s} {tag:24s} {len(poses):5d}/{run.total_input:<5d} '
+            f'{1000 * wall / n:6.1f} {1000 * cpu / n:6.1f}   '
             f'{np.median(et):.3f} / {np.percentile(et, 95):.3f}   '
             f'{np.median(er):.2f} / {np.percentile(er, 95):.2f}')
 
 
-def simulated(frames: int = 300) -> str:
+def parse_sets(items) -> dict:
+    """``KEY=VALUE`` strings -> overrides (numbers and true/false as such)."""
+    out = {}
+    for item in items:
+        key, sep, text = item.partition('=')
+        if not sep or not key:
+            raise SystemExit(f'--set expects KEY=VALUE, got {item!r}')
+        low = text.strip().lower()
+        if low in ('true', 'false'):
+            out[key] = low == 'true'
+            continue
+        try:
+            out[key] = int(text)
+        except ValueError:
+            try:
+                out[key] = float(text)
+            except ValueError:
+                out[key] = text
+    return out
+
+
+def simulated(frames: int = 300, overrides: dict = None) -> str:
     seq = make_sequence('indoor', 'laser2d', frames=frames, seed=0)
     _, gt = seq.ground_truth()
-    configs = node_configs(LASER_PRESET)
+    configs = node_configs(LASER_PRESET, overrides or None)
     pipe = ScanPipeline(configs.registration, configs.pipeline)
     t0 = time.perf_counter()
     est = np.array([pipe.process(s.points[:, :2], s.stamp).T_odom_sensor
@@ -101,14 +131,27 @@ def main() -> int:
     ap.add_argument('--limit', type=int, default=3000, help='scans per log (0: all)')
     ap.add_argument('--logs', default=','.join(LOGS))
     ap.add_argument('--plots', type=Path, default=None, help='folder for top-view PNGs')
+    ap.add_argument('--baseline', action='store_true',
+                    help='also the rows without the correlative search (correlative.mode=off)')
+    ap.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
+                    help='parameter override for every row (repeatable)')
+    ap.add_argument('--no-sim', action='store_true', help='skip the simulator row')
     args = ap.parse_args()
+    overrides = parse_sets(args.set)
+    variants = [('', overrides)]
+    if args.baseline:
+        variants.append(('no search', {**overrides, 'correlative.mode': 'off'}))
     warnings.simplefilter('ignore')
-    print('log        prior        aligned     ms/scan  vs wheels over 1 s: trans median / '
-          'p95 [m]  rot median / p95 [deg]')
+    print('log        prior                    aligned     ms/scan (wall cpu)  vs wheels over '
+          '1 s: trans median / p95 [m]  rot median / p95 [deg]')
     for name in args.logs.split(','):
-        for use_wheels in (True, False):
-            print(real_log(name, args.limit, use_wheels, args.plots), flush=True)
-    print(simulated())
+        for label, ov in variants:
+            for use_wheels in (True, False):
+                print(real_log(name, args.limit, use_wheels, args.plots, ov, label),
+                      flush=True)
+    if args.no_sim:
+        return 0
+    print(simulated(overrides=overrides))
     return 0
 
 

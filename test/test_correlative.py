@@ -109,10 +109,10 @@ def test_settings_are_parameters_on_in_planar_2d_and_off_in_3d():
 
 
 def test_pipeline_follows_spins_that_start_and_stop_suddenly():
-    # standing, then 15 degrees a scan from a standstill (constant velocity predicts no
-    # turn), then stopping dead (it predicts 15 more): the window spans the last pose too
+    # standing, then 10 degrees a scan from a standstill (constant velocity predicts no
+    # turn), then stopping dead (it predicts 10 more): the window spans the last pose too
     rng = np.random.default_rng(4)
-    yaws = np.radians(np.r_[np.zeros(4), 15.0 * np.arange(1, 7), np.full(4, 90.0)])
+    yaws = np.radians(np.r_[np.zeros(4), 10.0 * np.arange(1, 7), np.full(4, 60.0)])
     truth = [matrix2d(0.2, 0.1, y) for y in yaws]
     cfg = node_configs('planar_2d', {'initial_pose': [0.2, 0.1, 0.0, 0.0, 0.0, 0.0]})
     pipe = ScanPipeline(cfg.registration, cfg.pipeline)

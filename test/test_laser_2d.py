@@ -148,3 +148,26 @@ def test_constant_increment_prior_ignores_stamp_jitter():
     # the time-scaled prior extrapolates the 1 ms interval 299 times (clipped at 10)
     step = np.linalg.norm((invert(pipe_cv.pose) @ pipe_cv.predict(100.4))[:2, 3])
     assert step > 5 * np.linalg.norm(pipe_cv.delta[:2, 3])
+
+
+def test_laser_alone_keeps_track_through_the_intel_logs_crowded_start():
+    # scans 100-260 of the Intel log without the wheels: clutter and people round a slowly
+    # moving robot; ICP from a constant-velocity prior alone disagreed with the wheels by
+    # 1.2 m (95th percentile over 5 scans), with the correlative search by 0.4 m
+    log = read_carmen(RADISH / 'intel.clf.bz2')
+    scans = log.scans()[100:260]
+    stamps, _ = monotonic_stamps([s.stamp_s for s in log.scans()])
+    cfg = node_configs('planar_2d')
+    assert cfg.pipeline.correlative.mode == 'always'
+    pipe = ScanPipeline(cfg.registration, cfg.pipeline)
+    est = np.array([pipe.process(s.points(), t).T_odom_sensor
+                    for s, t in zip(scans, stamps[100:260])])
+    assert pipe.correlative_searches == len(scans) - 1
+    wheel = pose2d_to_matrix([s.laser_pose for s in scans])
+    dP = np.einsum('nij,njk->nik', invert(est[:-5]), est[5:])
+    dW = np.einsum('nij,njk->nik', invert(wheel[:-5]), wheel[5:])
+    E = np.einsum('nij,njk->nik', invert(dW), dP)
+    trans = np.linalg.norm(E[:, :2, 3], axis=1)
+    rot = np.degrees(np.abs(np.arctan2(E[:, 1, 0], E[:, 0, 0])))
+    assert np.median(trans) < 0.04 and np.percentile(trans, 95) < 0.6
+    assert np.percentile(rot, 95) < 2.0
