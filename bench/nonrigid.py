@@ -7,7 +7,9 @@ Cases (Laskov & Kambhamettu, PAMI 2003, sec. 6 style experiments):
   (c) real nonrigid pairs ``face-x/face-y`` and ``bunny-x/bunny-y`` (row i <-> row i),
       rigidly pre-aligned once by the core ICP (robust preset, from the centroid offset),
       the same input for every method;
-  (d) curve: the 2-D fish pair ``fish_source/fish_target`` (91 x 2, row i <-> row i).
+  (d) curve: the 2-D fish pair ``fish_source/fish_target`` (91 x 2, row i <-> row i);
+  (e) sequence: the simulated tongue-like blob bending and stretching over 12 frames
+      (rangereg_ros.sim.deforming), tracks by the composed pair fields vs the tags.
 In cases (a)-(c) the before- and after-surfaces are sampled independently (disjoint random
 subsets or independent samples); the fish is the same 91 samples, moved. The error of a
 before point is ``|x + v(x) - gt(x)|``.
@@ -16,7 +18,8 @@ the error of no motion at all (the before points themselves), a reference floor-
 on the face cases most of the surface does not move.
 
 Run:  .venv-bench/bin/python bench/nonrigid.py [--quick] [--points N] [--png FILE]
-      [--cases bending,smile,open_mouth,real,curve] [--methods full,small_def,pycpd,none]
+      [--cases bending,smile,open_mouth,real,curve,sequence[,scaling]]
+      [--methods full,small_def,pycpd,none]
       [--set KEY=VALUE ...] (motion parameters of our two methods)
 (``make bench-venv`` installs the pycpd peer.)
 """
@@ -197,9 +200,13 @@ def main(argv=None):
                     help='motion parameter for full and small_def (repeatable)')
     ap.add_argument('--labels', default='',
                     help='comma-separated substrings: only cases whose label has one')
-    ap.add_argument('--cases', default='bending,smile,open_mouth,real,curve',
+    ap.add_argument('--cases', default='bending,smile,open_mouth,real,curve,sequence',
                     help='comma-separated subset of the cases')
     ap.add_argument('--methods', default='full,small_def,pycpd,none')
+    ap.add_argument('--scaling-points', type=int, default=50000,
+                    help='points per surface of the case "scaling" (not run by default)')
+    ap.add_argument('--sequence-points', type=int, default=1500,
+                    help='points per frame of the simulated sequence (case "sequence")')
     args = ap.parse_args(argv)
     use = [m for m in METHODS if m[0] in args.methods.split(',')]
     for kv in args.set:
@@ -229,17 +236,60 @@ def main(argv=None):
                   flush=True)
     print('sizes: bending sheet diagonal 2.236 m; face bbox diagonal in mm; '
           'errors in the data units')
-    _plot(rows, args.png)
+    seq = run_sequence(args) if 'sequence' in args.cases.split(',') else None
+    if 'scaling' in args.cases.split(','):
+        run_scaling(args)
+    _plot(rows, args.png, seq)
     print(f'curves: {args.png}')
     return 0
 
 
-def _plot(rows, path):
+def run_sequence(args):
+    """The simulated tongue-like blob (12 frames): per-frame track errors vs no motion."""
+    from rangereg_ros.core.nonrigid_sequence import analyze_sequence
+    from rangereg_ros.sim.deforming import deforming_sequence
+    seq = deforming_sequence(frames=12, points=args.sequence_points, tags=20, seed=args.seed)
+    t0 = time.perf_counter()
+    res = analyze_sequence(seq.frames, dict(OVERRIDES), ground_truth=seq.tracks)
+    dt = time.perf_counter() - t0
+    none = np.linalg.norm(seq.tracks - seq.tracks[0], axis=2).mean(axis=1)
+    print(f'# sequence: 12 frames x {args.sequence_points} points, 20 tags, '
+          f'{dt:.1f} s for 11 pairs; errors in mm')
+    print('frame ' + ' '.join(f'{k:6d}' for k in range(12)))
+    print('full  ' + ' '.join(f'{1000 * v:6.2f}' for v in res.frame_errors))
+    print('none  ' + ' '.join(f'{1000 * v:6.2f}' for v in none))
+    print('dil   ' + ' '.join(f'{v:6.3f}' for v in np.median(res.track_dilation_total, 1)))
+    return res, none
+
+
+def run_scaling(args):
+    """Time and peak memory of the full method at ``--scaling-points`` per surface."""
+    rng = np.random.default_rng(args.seed)
+    n = args.scaling_points
+    for deg in (90, 180):
+        b = sheet(rng, n)
+        a = bend(sheet(rng, n), np.radians(deg))
+        mean, mx, dt, mem = measure(run_ours('full'), b, a, bend(b, np.radians(deg)), {})
+        print(f'scaling     {deg} deg x {n:<6d} full       {mean:9.4f} {mx:9.4f} '
+              f'time {dt:.1f} s  peak {mem:.0f} MiB', flush=True)
+
+
+def _plot(rows, path, seq=None):
     import matplotlib  # optional heavy dependency, only for the figure
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
     cases_ = ['bending', 'smile', 'open_mouth']
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    fig, axes = plt.subplots(1, 4 if seq else 3, figsize=(20 if seq else 15, 4.2))
+    if seq:
+        res, none = seq
+        ax = axes[3]
+        ax.plot(1000 * res.frame_errors, 'o-', label='full (composed pair fields)')
+        ax.plot(1000 * none, 's--', label='none')
+        ax.set_title('sequence: simulated tongue, 12 frames')
+        ax.set_xlabel('frame')
+        ax.set_ylabel('mean track error [mm]')
+        ax.grid(True, alpha=0.3)
+        ax.legend()
     for ax, case in zip(axes, cases_):
         for name in sorted({r[3] for r in rows}):
             pts = sorted((r[2] / r[6], r[4] / r[6]) for r in rows if r[0] == case and r[3] == name)

@@ -37,21 +37,27 @@ found with k-d trees as an area-weighted Gaussian mean of the k nearest points (
 form of the CPD soft assignment) whose width never falls below the sample spacing, and the
 point-to-point weight decays over the levels (``point_weight_final``): near convergence
 the tangential offset to independently placed samples is sampling noise, and the
-point-to-plane and normal terms carry the fine fit. The default observed dilation is the
-isometric prior ``delta_obs = 1`` (bending without stretch: the assumption of the paper-
-bending experiments, and nearly true of skin); it is not used with given correspondences,
-and ``dilation_weight=0`` turns it off for surfaces that stretch.
+point-to-plane and normal terms carry the fine fit. The default observed dilation
+(``dilation_target='auto'``) is the isometric prior ``delta_obs = 1`` (bending without
+stretch: the assumption of the paper-bending experiments, and nearly true of skin) unless
+the coarse soft-assignment field below finds a stretch; it is not used with given
+correspondences, and ``dilation_weight=0`` turns it off.
 
 Closeness of independently sampled surfaces fixes the motion along the normal but hardly
 along the surface (the aperture problem): on an unevenly sampled surface soft and closest-
 point targets are biased up the density gradient and towards the interior at borders, and
 the field slides sideways. Every level after the coarsest (``tangential_levels``) therefore
 pays ``tangential_weight * ((r1.dV)^2 + (r2.dV)^2)`` for the tangential part of its own
-increment ``dV`` (the coarse levels still take large tangential motion such as bending),
-and at the end the field is kept only if it lowers the symmetric point-to-plane distance
-between the surfaces below that of no motion (``zero_motion_check``): otherwise the
-surfaces coincide within the sampling spacing and the fitted field explains nothing but
-sampling noise. Neither applies to given correspondences.
+increment ``dV`` (the coarse levels still take large tangential motion such as bending).
+The coarse levels pay it too (``coarse_tangential``), but only where the surfaces already
+coincide: where the zero-motion point-to-plane distance, averaged over a neighbourhood, is
+within about ``still_factor`` times that between neighbouring samples of the after-surface
+itself, the data demand no motion, and a localised motion (a smile) must not drag the rest
+of the surface sideways; regions that do move keep their tangential freedom. At the end
+the field is kept only if it lowers the symmetric point-to-plane distance between the
+surfaces below that of no motion (``zero_motion_check``): otherwise the surfaces coincide
+within the sampling spacing and the fitted field explains nothing but sampling noise.
+Neither applies to given correspondences.
 
 ``method='full'`` uses the exact relations above (the dilation one linearised by
 Gauss-Newton at every iteration). ``method='small_deformation'`` uses their first-order
