@@ -115,25 +115,29 @@ def test_no_k_d_tree_is_built_over_the_incremental_map(indoor):
         assert pipe._target.levels[0]._tree is None
 
 
-def test_the_incremental_target_shows_the_map_as_of_its_last_renewal(indoor):
+def test_the_incremental_target_hides_degenerate_scans_until_renewal(indoor):
     scans, _ = indoor
-    every = lidar_pipeline(**{'local_map.rebuild_fraction': 0.0})
-    lazy = lidar_pipeline(**{'local_map.rebuild_fraction': 0.5})
-    renewed = {'every': 0, 'lazy': 0}
-    for sc in scans[:6]:
-        for name, pipe in (('every', every), ('lazy', lazy)):
-            before = pipe._target_birth
-            pipe.process(sc.points, sc.stamp)
-            renewed[name] += pipe._target_birth != before
-    assert renewed['every'] == 6 and 1 <= renewed['lazy'] < 6
-    # the points inserted after the renewal are in the map but not found by the target
-    grid, limit = lazy.map.grid, lazy._target_birth
-    late = grid.birth > limit
-    assert late.any() and lazy._target.levels[0].index.max_birth == limit
-    d, j = lazy._target.levels[0].nearest(grid.points[late], 0.05)
+    pipe = lidar_pipeline(**{'local_map.rebuild_fraction': 0.5})
+    for sc in scans[:3]:
+        pipe.process(sc.points, sc.stamp)
+        # a scan that constrained every direction is searched from the next scan on
+        assert pipe._target_birth == pipe.map.grid.inserts - 1
+    # a scan that took part of its pose from the prior waits for the next renewal
+    grid = pipe.map.grid
+    for sc in scans[3:5]:
+        res = pipe.process(sc.points, sc.stamp)
+        pipe._add_to_map(res.points[res.source_rows] @ res.T_odom_sensor[:3, :3].T
+                         + res.T_odom_sensor[:3, 3] + [0.0, 0.0, 0.3],
+                         res.T_odom_sensor[:3, 3], True, constrained=False)
+        assert pipe._target_birth == grid.inserts - 2
+    shown = grid.birth == grid.inserts - 3          # the first one, since renewed
+    assert shown.any() and np.all(pipe._target.levels[0].nearest(grid.points[shown], 0.05)[0]
+                                  == 0.0)
+    late = grid.birth > pipe._target_birth
+    assert late.any() and pipe._target.levels[0].index.max_birth == pipe._target_birth
+    d, j = pipe._target.levels[0].nearest(grid.points[late], 0.05)
     assert not np.any(np.isin(j[np.isfinite(d)], np.flatnonzero(late)))
-    d, j = grid.nearest(grid.points[late], 0.05)
-    assert np.all(d == 0.0)
+    assert np.all(grid.nearest(grid.points[late], 0.05)[0] == 0.0)
 
 
 def test_a_sampled_map_target_is_rebuilt_only_after_enough_map_changes(indoor):

@@ -78,10 +78,12 @@ class LocalMapConfig:
         'doc': 'a scan is thinned to one point per (fraction x voxel_size) cell before insertion',
         'range': (0.01, 1.0)})
     rebuild_fraction: float = field(default=0.1, metadata={
-        'doc': 'targets that are rebuilt from the map (a sampled target or the planar '
-               'pipeline; the incremental LiDAR map is searched in place and never rebuilt) '
-               'are rebuilt when the points added or removed since the last rebuild exceed '
-               'this fraction of it; 0 rebuilds after every scan', 'range': (0.0, 1.0)})
+        'doc': 'a target rebuilt from the map (a sampled target, the planar pipeline) is '
+               'rebuilt when the points added or removed since its last build exceed this '
+               'fraction of it; the incremental LiDAR map is searched in place (never '
+               'rebuilt) and shows each scan at once unless the scan was degenerate, which '
+               'waits for this fraction of changes; 0: every scan at once',
+        'range': (0.0, 1.0)})
 
 
 @dataclass(frozen=True)

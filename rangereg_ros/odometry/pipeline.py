@@ -190,23 +190,27 @@ class ScanPipeline:
                                         resolution=self.config.local_map.voxel_size,
                                         index=GridView(self.map.grid, self._target_birth))
 
-    def _add_to_map(self, points_odom: np.ndarray, origin: np.ndarray, thinned: bool) -> None:
+    def _add_to_map(self, points_odom: np.ndarray, origin: np.ndarray, thinned: bool,
+                    constrained: bool = True) -> None:
         """
-        Put a registered scan into the local map, and renew the target when enough changed.
+        Put a registered scan into the local map, and renew the target when due.
 
-        The target is the map as of its last renewal: it is renewed once the points added
-        and removed since exceed ``rebuild_fraction`` of it. A rebuilt target is rebuilt
-        then; the incremental map is searched in place, and hides the points that entered
-        after the renewal (:class:`~rangereg_ros.core.voxel_hash.GridView`), so nothing is
-        rebuilt. A target that lags the newest scans by a fraction of its size keeps the
-        trajectory from following its own newest poses (measured: with every scan searched
-        at once, a tunnel's floor height wandered 1.3 cm in 24 scans, against 4 mm).
+        A rebuilt target (a sampled one, the planar pipeline's) is rebuilt once the points
+        added and removed since its last build exceed ``rebuild_fraction`` of it. The
+        incremental map is searched in place and its target renewed after every scan whose
+        registration constrained every direction; a scan that took part of its pose from the
+        motion prior (a degenerate direction, :meth:`_prior_where_degenerate`) is kept out
+        of the target (:class:`~rangereg_ros.core.voxel_hash.GridView` hides later
+        insertions) until ``rebuild_fraction`` of the map has changed, so that a trajectory
+        through a tunnel does not follow its own newest, prior-made poses (measured on
+        test_degeneracy's tunnel: with every scan searched at once the floor height wandered
+        1.3 cm in 24 scans, against 4 mm).
         """
         added, removed = self.map.update(points_odom, origin, thinned=thinned)
         self._map_changes += added + removed
         renew = self._target is None or self._map_changes > \
             self.config.local_map.rebuild_fraction * self._target_size
-        if renew:
+        if renew or (self.incremental and constrained):
             self._map_changes, self._target_size = 0, len(self.map)
             self._target_birth = self.map.grid.inserts - 1
         if renew or self.incremental:
@@ -404,7 +408,7 @@ class ScanPipeline:
             self._target = self._reg.prepare_target(pts)
         elif self.config.reference == 'local_map':
             self._add_to_map(transform_points(pose, source), pose[:3, 3],
-                             source_rows is not None)
+                             source_rows is not None, constrained=not weak)
         t3 = time.perf_counter()
         if result is not None:
             self._recent_rmse.append(float(result.rmse))
