@@ -54,7 +54,7 @@ class VoxelMap:
 
     @property
     def points(self) -> np.ndarray:
-        """Return the map points (odom frame), a view valid until the map next changes."""
+        """Return the map's points in the odom frame, a view valid until the map changes."""
         return self.grid.points
 
     @property
