@@ -175,6 +175,7 @@ def main() -> int:
            '-r', '__ns:=/bench']
     for kv in args.set:
         cmd += ['-p', kv]
+    t_spawn = time.monotonic()
     node_proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL,
                                  stderr=subprocess.PIPE, text=True)
     rclpy.init(args=[])   # our own argv (--set k:=v) is not ROS arguments
@@ -209,6 +210,7 @@ def main() -> int:
                   node_proc.poll() is not None else 'timeout', file=sys.stderr)
             node_proc.kill()
             return 1
+    t_up = time.monotonic() - t_spawn
     time.sleep(1.0)    # let discovery settle so the first clouds are not lost
 
     street = Street()
@@ -285,6 +287,9 @@ def main() -> int:
           f'processed {diag.get("processed", "?")}  skipped {diag.get("skipped", "?")}  '
           f'dropped invalid {diag.get("dropped_invalid", "?")}  failed {diag.get("failed", "?")}'
           f'  poses back {len(poses)}')
+    print(f'start-up: node up (its publishers discovered) {t_up:.2f} s after the process '
+          f'started' + (f'; the first cloud\'s pose came back after {lat[0]:.0f} ms'
+                        if lat.size else ''))
     if lat.size:
         print(f'end-to-end latency ms: p50 {np.percentile(lat, 50):.1f}  '
               f'p95 {np.percentile(lat, 95):.1f}  max {lat.max():.1f}')

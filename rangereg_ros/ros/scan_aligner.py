@@ -48,6 +48,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, PoseStamped, PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry, Path
 import numpy as np
+from rangereg_ros.core import kernels
 from rangereg_ros.core.geometry import invert, pose_from_xyzrpy, transform_points
 from rangereg_ros.core.io import load_model
 from rangereg_ros.core.nonrigid import analyze_motion
@@ -689,6 +690,9 @@ def main(args: Optional[List[str]] = None) -> int:
         except (ConfigError, ValueError, OSError) as err:
             print(f'scan_aligner: error: {err}', file=sys.stderr)
             return 2
+        # load the compiled kernels now (from numba's disk cache, which `make` fills) rather
+        # than on the first scan; a cold cache compiles them here, once
+        node.get_logger().info(f'numba kernels ready in {kernels.warm_up():.2f} s')
         executor = MultiThreadedExecutor(num_threads=2)
         executor.add_node(node)
         try:
