@@ -32,6 +32,8 @@ def test_nonrigid_fish_curve_beats_cpd():
     # no motion 0.49, pycpd (alpha = beta = 2) 0.038
     assert e.mean() < 0.02 and e.mean() < 0.05 * none, (e.mean(), none)
     assert r.displacement.shape == (91, 2) and r.normals.shape == (91, 2)
+    # the same 91 samples, moved: the soft assignment is one to one, no closest-point levels
+    assert r.summary()['start'] == 'soft' and est.fine_levels_ == 0
     np.testing.assert_allclose(np.einsum('ij,ij->i', r.r1, r.normals), 0, atol=1e-9)
     np.testing.assert_allclose(est.predict(x[:5]), r.displacement[:5], atol=1e-9)
     assert set(r.fields()) == {'x', 'y', 'dx', 'dy', 'magnitude', 'dilation', 'divergence'}

@@ -313,7 +313,10 @@ class MotionResult:
     zeros); ``dilation`` the modulus of dilation (area ratio, a curve's length ratio,
     1 = no stretch); ``divergence`` the surface divergence of the motion (``dilation - 1``
     to first order); ``normal_residual`` the angle [rad] between the normal predicted by
-    the motion gradient and the after-surface normal at the matched point.
+    the motion gradient and the after-surface normal at the matched point; ``start`` the
+    start the fine levels were kept from ('zero': no motion, 'soft': the coarse soft-
+    assignment field) and ``stretch`` the coarse field's |median dilation - 1| (None
+    without a coarse stage).
     """
 
     points: Points
@@ -336,6 +339,8 @@ class MotionResult:
     time_s: float = 0.0
     num_centres: int = 0
     sigma: float = 0.0
+    start: str = 'zero'
+    stretch: Optional[float] = None
 
     @property
     def magnitude(self) -> FloatArray:
@@ -364,6 +369,8 @@ class MotionResult:
             'converged': bool(self.converged),
             'centres': int(self.num_centres),
             'sigma': float(self.sigma),
+            'start': self.start,
+            'stretch': None if self.stretch is None else float(self.stretch),
             'time_s': float(self.time_s),
         }
 
@@ -811,7 +818,7 @@ class NonrigidMotion:
             method=cfg.method, iterations=self.n_iter_, converged=self.converged_,
             T_after_before=self.T_after_before_, time_s=time.perf_counter() - t0,
             num_centres=int(sum(lv[0].shape[0] for lv in self._levels)),
-            sigma=float(self.sigma_))
+            sigma=float(self.sigma_), start=self.start_, stretch=self.stretch_)
 
     # ---------------------------------------------------------------- prediction
     def _check_fitted(self) -> None:
