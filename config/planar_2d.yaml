@@ -7,8 +7,9 @@
 # Every scan is also searched exhaustively (correlative scan matching, Olson ICRA 2009: x, y
 # within 0.3 m and yaw within 12 degrees of the prediction, widened to contain the last pose)
 # on a 5 cm likelihood table of the map, and registered again from the best pose found when
-# ICP ended elsewhere; that alignment replaces the prediction's when its mean likelihood is
-# higher by 0.01 or more. Without wheel odometry, spins and people round a standing robot
+# ICP ended elsewhere; that alignment replaces the prediction's when its mean likelihood,
+# less 0.05 x (its distance from the prediction or the last pose in window half-widths)^2,
+# is higher by 0.01 or more. Without wheel odometry, spins and people round a standing robot
 # otherwise fold the map.
 # Degeneracy at an information ratio of 20, not the 3-D 50: point-to-line on laser lines
 # reaches only 40-100 in a straight corridor, ordinary 2-D scenes stay below 10.

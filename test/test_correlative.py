@@ -100,9 +100,11 @@ def test_bad_input_is_refused_naming_the_problem(call, message):
 def test_settings_are_parameters_on_in_planar_2d_and_off_in_3d():
     schema = ParameterSchema('planar_2d')
     for name in ('correlative.mode', 'correlative.linear_window',
-                 'correlative.angular_window_deg', 'correlative.coarse_factor'):
+                 'correlative.angular_window_deg', 'correlative.coarse_factor',
+                 'correlative.prior_weight', 'correlative.include_rest'):
         assert name in schema.by_name
-    assert node_configs('planar_2d').pipeline.correlative.mode == 'always'
+    planar = node_configs('planar_2d').pipeline.correlative
+    assert (planar.mode, planar.prior_weight, planar.min_gain) == ('always', 0.05, 0.01)
     assert node_configs('lidar_odometry').pipeline.correlative.mode == 'off'
     with pytest.raises(Exception, match='correlative.mode'):
         node_configs('planar_2d', {'correlative.mode': 'sometimes'})
