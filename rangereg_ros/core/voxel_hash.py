@@ -282,6 +282,50 @@ def _knn(queries, kk, radius, edge, coords, state, count, slots, points, mask):
     return dist, idx
 
 
+@numba.njit(cache=True)
+def neighbourhood_covariances(points, idx):
+    """
+    Mean-centred covariance of each row's neighbours ``points[idx[i, idx[i] >= 0]]``.
+
+    Returns (covariances (N, 3, 3), neighbour counts (N,)); rows with fewer than one
+    neighbour get zeros. One pass per row, without gathering the (N, k, 3) neighbourhoods.
+    """
+    n, kk = idx.shape
+    cov = np.zeros((n, 3, 3))
+    cnt = np.zeros(n, dtype=np.int64)
+    for i in range(n):
+        m = 0
+        sx = sy = sz = 0.0
+        for a in range(kk):
+            r = idx[i, a]
+            if r < 0:
+                continue
+            sx += points[r, 0]
+            sy += points[r, 1]
+            sz += points[r, 2]
+            m += 1
+        cnt[i] = m
+        if m == 0:
+            continue
+        mx, my, mz = sx / m, sy / m, sz / m
+        c00 = c01 = c02 = c11 = c12 = c22 = 0.0
+        for a in range(kk):
+            r = idx[i, a]
+            if r < 0:
+                continue
+            dx, dy, dz = points[r, 0] - mx, points[r, 1] - my, points[r, 2] - mz
+            c00 += dx * dx
+            c01 += dx * dy
+            c02 += dx * dz
+            c11 += dy * dy
+            c12 += dy * dz
+            c22 += dz * dz
+        cov[i, 0, 0], cov[i, 0, 1], cov[i, 0, 2] = c00 / m, c01 / m, c02 / m
+        cov[i, 1, 0], cov[i, 1, 1], cov[i, 1, 2] = c01 / m, c11 / m, c12 / m
+        cov[i, 2, 0], cov[i, 2, 1], cov[i, 2, 2] = c02 / m, c12 / m, c22 / m
+    return cov, cnt
+
+
 class VoxelHashGrid:
     """
     Points binned in voxels of edge ``edge`` [m], at most ``per_voxel`` each (first come).
@@ -450,4 +494,5 @@ def warm_up() -> None:
     g.nearest(np.zeros((1, 3)), 1.0)
     g.knn(np.zeros((1, 3)), 2, 1.0)
     g.remove(np.array([True, False, False]))
+    neighbourhood_covariances(g.points, np.array([[0, 1], [1, -1]]))
     g.insert(np.random.default_rng(0).uniform(-40, 40, (200, 3)))

@@ -8,7 +8,7 @@ import numpy as np
 
 from rangereg_ros.core.geometry import LocalFeatures, symmetric_eig3
 from rangereg_ros.core.voxel import first_per_voxel
-from rangereg_ros.core.voxel_hash import VoxelHashGrid
+from rangereg_ros.core.voxel_hash import neighbourhood_covariances, VoxelHashGrid
 
 from .config import LocalMapConfig
 
@@ -152,18 +152,13 @@ class VoxelMap:
             return 0
         pts = self.grid.points
         q = pts[rows]
-        dist, idx = self.grid.knn(q, self.feature_k, self.feature_radius)
-        valid = idx >= 0
-        cnt = valid.sum(axis=1)
+        _, idx = self.grid.knn(q, self.feature_k, self.feature_radius)
+        cov, cnt = neighbourhood_covariances(pts, idx)
         ok = cnt >= 3
-        rows, q, idx, valid, cnt = rows[ok], q[ok], idx[ok], valid[ok], cnt[ok]
+        if not ok.all():
+            rows, q, cov = rows[ok], q[ok], cov[ok]
         if rows.shape[0] == 0:
             return 0
-        nb = pts[np.where(valid, idx, rows[:, None])]
-        w = valid[:, :, None]
-        mean = (nb * w).sum(axis=1, keepdims=True) / cnt[:, None, None]
-        d = (nb - mean) * w
-        cov = np.matmul(d.transpose(0, 2, 1), d) / cnt[:, None, None]
         evals, normals = symmetric_eig3(cov)
         evals = np.clip(evals, 0.0, None)
         flip = np.einsum('ij,ij->i', normals, np.asarray(viewpoint, dtype=float) - q) < 0
