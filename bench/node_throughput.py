@@ -307,10 +307,10 @@ def main() -> int:
           f'({os.cpu_count()} cores)')
     if mem:
         m = np.array(mem, dtype=float)
-        first = m[m[:, 0] <= m[-1, 0] * 0.25, 1].mean() / 1024
-        last = m[m[:, 0] >= m[-1, 0] * 0.75, 1].mean() / 1024
-        print(f'node memory: peak RSS {peak / 1024:.0f} MiB; mean RSS first quarter '
-              f'{first:.0f} MiB, last quarter {last:.0f} MiB')
+        thirds = [m[(m[:, 0] >= m[-1, 0] * a / 3) & (m[:, 0] <= m[-1, 0] * (a + 1) / 3),
+                    1].mean() / 1024 for a in range(3)]
+        print(f'node memory: peak RSS {peak / 1024:.0f} MiB; mean RSS by third of the run '
+              f'{thirds[0]:.0f} / {thirds[1]:.0f} / {thirds[2]:.0f} MiB')
     common = sorted(set(poses) & {round(k, 9) for k in truth})
     if len(common) >= 2:
         T0 = truth[common[0]]
