@@ -111,6 +111,61 @@ class DegeneracyConfig:
                              f'{self.threshold}')
 
 
+CORRELATIVE_MODES = ('off', 'suspect', 'always')
+
+
+@dataclass(frozen=True)
+class CorrelativeConfig:
+    """
+    Correlative scan matching (Olson, ICRA 2009) for planar scans the ICP may have lost.
+
+    An exhaustive search of (x, y, theta) around the prediction on a likelihood table of the
+    local map (:mod:`rangereg_ros.core.correlative`), then ICP from the best pose found; the
+    result with the higher likelihood score less the motion-prior penalty (ICP from the
+    prediction, from rest, from the correlative pose) is kept, another than the prediction's
+    only when higher by ``min_gain``. ``suspect``: when the prediction's fit fails or is
+    ``motion_prior_retry`` times worse than usual, or its score is below ``min_score``;
+    ``always``: every scan. Planar registration (``dof: planar``) only.
+    """
+
+    mode: str = field(default='off', metadata={
+        'doc': 'off, suspect (scans whose ICP fit from the prediction is suspect) or always',
+        'choices': CORRELATIVE_MODES})
+    linear_window: float = field(default=0.3, metadata={
+        'doc': 'half-width of the search in x and y around the prediction [m]',
+        'range': (0.0, 20.0)})
+    angular_window_deg: float = field(default=12.0, metadata={
+        'doc': 'half-width of the search in yaw around the prediction [deg]',
+        'range': (0.0, 180.0)})
+    angular_step_deg: float = field(default=0.5, metadata={
+        'doc': 'yaw step of the search lattice [deg] (x, y step: resolution)',
+        'range': (0.01, 10.0)})
+    include_rest: bool = field(default=True, metadata={
+        'doc': 'widen the window to contain the last pose too (a spin or a drive that '
+               'stopped, as well as one that goes on)'})
+    resolution: float = field(default=0.05, metadata={
+        'doc': 'cell edge of the likelihood table [m]', 'range': (0.005, 1.0)})
+    sigma: float = field(default=0.1, metadata={
+        'doc': 'standard deviation of a scan point around the map [m] (table: '
+               'exp(-d^2 / 2 sigma^2), 0 beyond 3 sigma)', 'range': (0.001, 5.0)})
+    coarse_factor: int = field(default=8, metadata={
+        'doc': 'fine cells per coarse cell of the branch-and-bound search (1: flat search)',
+        'range': (1, 64)})
+    max_points: int = field(default=200, metadata={
+        'doc': 'scan points (evenly strided) the search scores', 'range': (10, 100000)})
+    min_gain: float = field(default=0.01, metadata={
+        'doc': 'another alignment replaces the one from the prediction only when its mean '
+               'likelihood is higher by at least this (0..1)', 'range': (0.0, 1.0)})
+    prior_weight: float = field(default=0.05, metadata={
+        'doc': 'an alignment\'s score loses weight x ((d / linear_window)^2 + (dyaw / '
+               'angular_window)^2), d and dyaw from the prediction (or the last pose, when '
+               'nearer and include_rest): the motion prior of the comparison',
+        'range': (0.0, 10.0)})
+    min_score: float = field(default=0.0, metadata={
+        'doc': 'suspect mode: also search when the ICP pose scores below this mean '
+               'likelihood (0..1); 0: the RMSE test alone', 'range': (0.0, 1.0)})
+
+
 @dataclass(frozen=True)
 class PipelineConfig:
     """Keys of the odometry pipeline that are not part of the registration core."""
@@ -157,6 +212,7 @@ class PipelineConfig:
                '[rad]'})
     local_map: LocalMapConfig = field(default_factory=LocalMapConfig)   # nested section
     degeneracy: DegeneracyConfig = field(default_factory=DegeneracyConfig)   # nested section
+    correlative: CorrelativeConfig = field(default_factory=CorrelativeConfig)   # nested section
 
     def __post_init__(self) -> None:
         mode = DeskewMode(deskew_text(self.deskew))

@@ -50,6 +50,7 @@ import warnings
 import numpy as np
 
 from rangereg_ros.core.config import default_config, RegistrationConfig
+from rangereg_ros.core.correlative import correlative_match, LikelihoodGrid, pose2d
 from rangereg_ros.core.geometry import (invert, make_transform, orthonormalize,
                                         pose_from_xyzrpy, project_planar, se3_exp, se3_log,
                                         skew, transform_points)
@@ -446,28 +447,97 @@ class ScanPipeline:
         pollutes the map. With ``motion_prior_retry`` = k > 0, a result whose inlier RMSE
         exceeds k times the median of the recent scans', or a failed registration, is
         registered again from the last pose (no motion), and the lower-RMSE alignment is kept.
+        With ``correlative.mode`` (planar only) such a scan (``suspect``; also one whose
+        likelihood score is below ``correlative.min_score``), or every scan (``always``), is
+        also searched exhaustively around the prediction (:meth:`_correlative_pose`) and
+        registered from the best pose found; of all the alignments the one whose pose puts
+        the scan's points where the map's likelihood, less a motion-prior penalty on its
+        distance from the prediction or the last pose (``correlative.prior_weight``), is
+        highest is kept, if it beats the prediction's by ``correlative.min_gain`` (in a
+        corridor all poses along it score alike, and the prediction is the better guess).
         """
         k = self.config.motion_prior_retry
-        if not (k > 0 and self.pose is not None):
+        mode = self.config.correlative.mode if self.planar else 'off'
+        if not ((k > 0 or mode != 'off') and self.pose is not None):
             return self._align(pts, source, guess)
         try:
             result, pose = self._align(pts, source, guess)
         except RegistrationError:
             result, pose = None, None
-        else:
-            typical = float(np.median(self._recent_rmse)) if self._recent_rmse else np.inf
-            if result.rmse <= k * typical:
-                return result, pose
-        try:
-            alt, alt_pose = self._align(pts, source, self.pose)
-        except RegistrationError:
-            if result is None:
-                raise
+        typical = float(np.median(self._recent_rmse)) if self._recent_rmse else np.inf
+        suspect = result is None or (k > 0 and result.rmse > k * typical)
+        grid = None
+        if not suspect and mode == 'suspect' and self.config.correlative.min_score > 0:
+            grid = self._likelihood_grid()
+            suspect = grid is not None and \
+                grid.score(pose, pts) < self.config.correlative.min_score
+        if not suspect and mode != 'always':
             return result, pose
-        self.retries += 1
-        if result is None or alt.rmse < result.rmse:
-            return alt, alt_pose
-        return result, pose
+        tries = [(result, pose)] if result is not None else []
+        error = None
+        if suspect and k > 0:
+            try:
+                tries.append(self._align(pts, source, self.pose))
+                self.retries += 1
+            except RegistrationError as exc:
+                error = exc
+        if mode != 'off':
+            grid = grid if grid is not None else self._likelihood_grid()
+            if grid is not None:
+                T_csm = self._correlative_pose(grid, pts, guess)
+                # ICP from the search's pose unless an alignment already lies within two
+                # lattice steps of it (the same basin: ICP would end where it did)
+                cfg = self.config.correlative
+                near = [np.hypot(*(T_csm[:2, 3] - p[:2, 3])) <= 2 * cfg.resolution
+                        and abs(np.arctan2(p[1, 0] * T_csm[0, 0] - p[0, 0] * T_csm[1, 0],
+                                           p[0, 0] * T_csm[0, 0] + p[1, 0] * T_csm[1, 0]))
+                        <= np.radians(2 * cfg.angular_step_deg) for _, p in tries]
+                if not any(near):
+                    try:
+                        tries.append(self._align(pts, source, T_csm))
+                    except RegistrationError as exc:
+                        error = exc
+        if not tries:
+            raise error if error is not None else RegistrationError(
+                'registration failed from the prediction')
+        if mode == 'off' or grid is None:
+            return min(tries, key=lambda rp: rp[0].rmse)
+        cfg = self.config.correlative
+        refs = [guess, self.pose] if cfg.include_rest else [guess]
+        scale = np.maximum([cfg.linear_window, np.radians(cfg.angular_window_deg)], 1e-3)
+        scores = [grid.score(p, pts) - cfg.prior_weight * min(
+            np.sum((np.array([np.hypot(*(p[:2, 3] - r[:2, 3])),
+                              np.arctan2(r[0, 0] * p[1, 0] - r[1, 0] * p[0, 0],
+                                         r[0, 0] * p[0, 0] + r[1, 0] * p[1, 0])]) / scale) ** 2)
+            for r in refs) for _, p in tries]
+        best = int(np.argmax(scores))
+        if result is not None and scores[best] < scores[0] + self.config.correlative.min_gain:
+            return tries[0]                    # not clearly better than the prediction's
+        return tries[best]
+
+    def _likelihood_grid(self) -> Any:
+        """Return the reference's likelihood table (rebuilt when the target is), or None."""
+        cache = getattr(self, '_csm_cache', None)
+        target = self._model_target if self.config.reference == 'model' else self._target
+        if cache is not None and cache[0] is target:
+            return cache[1]
+        ref = self.map_points()
+        cfg = self.config.correlative
+        grid = LikelihoodGrid(ref, cfg.resolution, cfg.sigma,
+                              margin=cfg.linear_window + cfg.coarse_factor * cfg.resolution) \
+            if ref.shape[0] else None
+        self._csm_cache = (target, grid)
+        return grid
+
+    def _correlative_pose(self, grid: Any, pts: np.ndarray, guess: Transform) -> Transform:
+        """Search the table around ``guess`` (and the last pose); the best lattice pose."""
+        cfg = self.config.correlative
+        self.correlative_searches = getattr(self, 'correlative_searches', 0) + 1
+        match = correlative_match(
+            grid, pts, guess, cfg.linear_window, np.radians(cfg.angular_window_deg),
+            np.radians(cfg.angular_step_deg), cfg.coarse_factor, cfg.max_points,
+            extra=pose2d(self.pose) if cfg.include_rest else None)
+        return match.T
 
     def _prior_where_degenerate(self, prior: Transform, result: Any, pose: Transform,
                                 source: np.ndarray) -> Tuple[Transform, Tuple, float]:
