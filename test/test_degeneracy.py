@@ -26,6 +26,7 @@ from rangereg_ros.sim.simulate import make_sequence
 SPEED = 1.5         # m/s along x
 RATE = 10.0         # scans per second
 REST = 4            # scans standing still first
+TUNNEL = 50.0       # degeneracy.threshold for tunnels (3-D presets default to 0, off)
 
 
 def raycast(origin, lo, hi, elevations_deg, azimuth_step_deg, rng, noise=0.01,
@@ -103,7 +104,7 @@ def along_error(results):
 @pytest.fixture(scope='module')
 def tunnel():
     return {'off': run(tunnel_scan, 'lidar_odometry', 0.0, 24),
-            'on': run(tunnel_scan, 'lidar_odometry', None, 24)}
+            'on': run(tunnel_scan, 'lidar_odometry', TUNNEL, 24)}
 
 
 def test_a_tunnel_scan_keeps_the_prior_along_the_tunnel(tunnel):
@@ -136,7 +137,7 @@ def test_a_perturbed_prior_is_kept_along_and_corrected_across():
     # an external guess (e.g. wheel odometry) 0.2 m ahead and 5 cm to the side
     k = REST + 6
     guess = {k: pose(truth(k) + 0.2, 0.05)}
-    kept = run(tunnel_scan, 'lidar_odometry', None, k + 1, guesses=guess)[-1]
+    kept = run(tunnel_scan, 'lidar_odometry', TUNNEL, k + 1, guesses=guess)[-1]
     assert kept.T_odom_sensor[0, 3] == pytest.approx(truth(k) + 0.2, abs=1e-3)
     assert kept.T_odom_sensor[1, 3] == pytest.approx(0.0, abs=0.01)
     free = run(tunnel_scan, 'lidar_odometry', 0.0, k + 1, guesses=guess)[-1]
@@ -147,16 +148,16 @@ def test_a_well_constrained_scene_is_not_touched():
     # the simulated hall of test_core_odometry: walls, pillars, shelves (ratio about 5)
     scans = list(make_sequence('indoor', 'vlp16', frames=8, seed=2).scans())
     poses = {}
-    for threshold in (None, 0.0):
-        configs = node_configs('lidar_odometry', {'max_range': 30.0} if threshold is None
-                               else {'max_range': 30.0, 'degeneracy.threshold': threshold})
+    for threshold in (TUNNEL, 0.0):
+        configs = node_configs('lidar_odometry', {'max_range': 30.0,
+                                                  'degeneracy.threshold': threshold})
         pipeline = ScanPipeline(configs.registration, configs.pipeline)
         results = [pipeline.process(s.points, s.stamp) for s in scans]
         poses[threshold] = np.array([r.T_odom_sensor for r in results])
-        if threshold is None:
+        if threshold:
             assert all(r.degenerate_directions == () for r in results)
             assert all(0.0 < r.degeneracy_ratio < 25.0 for r in results[1:])
-    assert np.array_equal(poses[None], poses[0.0])
+    assert np.array_equal(poses[TUNNEL], poses[0.0])
 
 
 @pytest.mark.parametrize('reference', ['local_map', 'previous'])
@@ -176,14 +177,14 @@ def test_planar_corridor_stays_planar_and_follows_the_prior(reference):
 
 
 def test_threshold_is_a_validated_node_parameter():
-    assert PipelineConfig().degeneracy.threshold == 50.0
+    assert PipelineConfig().degeneracy.threshold == 0.0          # 3-D: off unless asked for
     off = PipelineConfig().with_overrides({'degeneracy.threshold': 0})
     assert off.degeneracy.threshold == 0.0
     with pytest.raises(ConfigError, match='degeneracy'):
         PipelineConfig().with_overrides({'degeneracy.threshold': 1.5})
     assert 'degeneracy.threshold' in node_configs('lidar_odometry').pipeline.flatten()
     declared = {p.name: p for p in ParameterSchema('lidar_odometry').specs}
-    assert declared['degeneracy.threshold'].default == 50.0       # a ROS parameter of the node
+    assert declared['degeneracy.threshold'].default == 0.0        # a ROS parameter of the node
     assert node_configs('planar_2d').pipeline.degeneracy.threshold == 20.0
 
 
@@ -192,7 +193,7 @@ def test_rangereg_odometry_counts_the_degenerate_scans(tmp_path, capsys):
     for k in range(6):
         write_ply(tmp_path / f'{k:03d}.ply', tunnel_scan(truth(k), rng))
     assert cli_main(['odometry', str(tmp_path), '--quiet', '--out',
-                     str(tmp_path / 'out.tum')]) == 0
+                     str(tmp_path / 'out.tum'), '--set', f'degeneracy.threshold={TUNNEL}']) == 0
     out = capsys.readouterr().out
     assert '6 of 6 scans aligned' in out
     m = re.search(r'(\d) of 6 scans degenerate \((\d) with at least half of the motion along '

@@ -97,12 +97,21 @@ class DegeneracyConfig:
     prediction (solution remapping, Zhang, Kaess and Singh, ICRA 2016): not at all up to
     ``ratio = threshold / 2``, half at ``threshold``, wholly from ``2 threshold`` on
     (log-linear between, so that a direction that comes and goes does not switch the pose).
+
+    Off (0) by default for 3-D: the ratio does not tell a tunnel from a street canyon with
+    few features (bench/node_throughput.py's canyon reached 83-150, test_degeneracy's square
+    tunnel 43-159), and on the canyon, where ICP is right, remapping to the constant-velocity
+    prior froze the velocity's first error into the trajectory: 93 m lost over 120 m, against
+    a few centimetres without it. 50 suits tunnels and mines, best with wheel odometry as the
+    prior (``initial_guess.topic``); ``planar_2d`` sets 20 (2-D corridors).
     """
 
-    threshold: float = field(default=50.0, metadata={
+    threshold: float = field(default=0.0, metadata={
         'doc': 'information ratio (best / weakest translation direction, rotation marginalised) '
                'at which the pose takes half of its motion along the weak direction from the '
-               'motion prior; none below threshold/2, all of it from 2 x threshold; 0 disables',
+               'motion prior; none below threshold/2, all of it from 2 x threshold; 0 disables '
+               '(the 3-D default: a street canyon can score as high as a tunnel; 50 for '
+               'tunnels, planar_2d uses 20)',
         'range': (0.0, 1.0e12)})
 
     def __post_init__(self) -> None:
