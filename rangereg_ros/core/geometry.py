@@ -9,7 +9,6 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from .types import FloatArray, Normals, Points, Transform
-from .voxel_hash import neighbourhood_covariances
 
 
 PARALLEL_QUERY_MIN = 8000
@@ -254,8 +253,10 @@ def estimate_features(points: Points, k: int = 15, tree: Optional[cKDTree] = Non
     _, idx = tree.query(points, k=k, workers=workers or query_workers(n, k))
     if np.ptp(points[:, 2]) == 0.0:
         return _planar_features(points, idx, viewpoint)
-    cov, _ = neighbourhood_covariances(np.ascontiguousarray(points, dtype=np.float64),
-                                       np.ascontiguousarray(idx.reshape(n, k), dtype=np.int64))
+    nb = points[idx]                                   # (N, k, 3)
+    mean = nb.mean(axis=1, keepdims=True)
+    d = nb - mean
+    cov = np.matmul(d.transpose(0, 2, 1), d) / k
     evals, normals = symmetric_eig3(cov)
     evals = np.clip(evals, 0.0, None)
     vp = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=float)
