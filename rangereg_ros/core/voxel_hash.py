@@ -168,6 +168,13 @@ def _box_gap2(q, i, j, k, edge):
     return a * a + b * b + c * c
 
 
+@numba.njit(cache=True, inline='always')
+def _cell(q, offset, inv):
+    """Integer voxel coordinates of ``q + offset`` (the same offset on every axis)."""
+    return (np.int64(np.floor((q[0] + offset) * inv)), np.int64(np.floor((q[1] + offset) * inv)),
+            np.int64(np.floor((q[2] + offset) * inv)))
+
+
 @numba.njit(cache=True)
 def _scan_voxel(q, h, count, slots, points, best, arg, birth, max_birth):
     for p in range(count[h]):
@@ -195,18 +202,12 @@ def _nearest(queries, radius, edge, coords, state, count, slots, points, mask, b
         q = queries[qi]
         best, arg = r2, -1
         # the query's own voxel first: its nearest point there prunes most neighbours
-        ci = np.int64(np.floor(q[0] * inv))
-        cj = np.int64(np.floor(q[1] * inv))
-        ck = np.int64(np.floor(q[2] * inv))
+        ci, cj, ck = _cell(q, 0.0, inv)
         h = _find(coords, state, ci, cj, ck, mask)
         if h >= 0:
             best, arg = _scan_voxel(q, h, count, slots, points, best, arg, birth, max_birth)
-        i0 = np.int64(np.floor((q[0] - radius) * inv))
-        i1 = np.int64(np.floor((q[0] + radius) * inv))
-        j0 = np.int64(np.floor((q[1] - radius) * inv))
-        j1 = np.int64(np.floor((q[1] + radius) * inv))
-        k0 = np.int64(np.floor((q[2] - radius) * inv))
-        k1 = np.int64(np.floor((q[2] + radius) * inv))
+        i0, j0, k0 = _cell(q, -radius, inv)
+        i1, j1, k1 = _cell(q, radius, inv)
         for i in range(i0, i1 + 1):
             for j in range(j0, j1 + 1):
                 for k in range(k0, k1 + 1):
@@ -255,18 +256,12 @@ def _knn(queries, kk, radius, edge, coords, state, count, slots, points, mask):
         bd = dist[qi]
         bi = idx[qi]
         worst = radius * radius
-        ci = np.int64(np.floor(q[0] * inv))
-        cj = np.int64(np.floor(q[1] * inv))
-        ck = np.int64(np.floor(q[2] * inv))
+        ci, cj, ck = _cell(q, 0.0, inv)
         h = _find(coords, state, ci, cj, ck, mask)
         if h >= 0:
             worst = _scan_voxel_k(q, h, count, slots, points, bd, bi, worst)
-        i0 = np.int64(np.floor((q[0] - radius) * inv))
-        i1 = np.int64(np.floor((q[0] + radius) * inv))
-        j0 = np.int64(np.floor((q[1] - radius) * inv))
-        j1 = np.int64(np.floor((q[1] + radius) * inv))
-        k0 = np.int64(np.floor((q[2] - radius) * inv))
-        k1 = np.int64(np.floor((q[2] + radius) * inv))
+        i0, j0, k0 = _cell(q, -radius, inv)
+        i1, j1, k1 = _cell(q, radius, inv)
         for i in range(i0, i1 + 1):
             for j in range(j0, j1 + 1):
                 for k in range(k0, k1 + 1):
