@@ -56,11 +56,15 @@ import yaml  # noqa: E402
 class Street:
     """A straight street canyon along x; the sensor drives along it at 1.73 m height."""
 
-    def __init__(self, seed: int = 0) -> None:
+    def __init__(self, seed: int = 0, length: float = 300.0) -> None:
+        """Facade recesses and poles from x = -50 m to ``length`` - 50 m (as dense for any)."""
         rng = np.random.default_rng(seed)
-        self.recess = np.sort(rng.uniform(-50, 250, (60, 1)), axis=0) + [[0.0, 3.0]]
-        self.poles = np.column_stack([rng.uniform(-50, 250, 40),
-                                      rng.choice([-6.5, 6.5], 40) + rng.normal(0, 0.3, 40)])
+        n_recess, n_poles = int(round(60 * length / 300.0)), int(round(40 * length / 300.0))
+        self.recess = np.sort(rng.uniform(-50, length - 50, (n_recess, 1)), axis=0) + \
+            [[0.0, 3.0]]
+        self.poles = np.column_stack([rng.uniform(-50, length - 50, n_poles),
+                                      rng.choice([-6.5, 6.5], n_poles)
+                                      + rng.normal(0, 0.3, n_poles)])
         self.rng = np.random.default_rng(seed + 1)
 
     def pose(self, t: float) -> np.ndarray:
@@ -213,7 +217,8 @@ def main() -> int:
     t_up = time.monotonic() - t_spawn
     time.sleep(1.0)    # let discovery settle so the first clouds are not lost
 
-    street = Street()
+    # the scene outlasts the drive (1 m/s) and the sensor's 40 m of sight
+    street = Street(length=max(300.0, args.duration + 150.0))
     truth = {}
     published = [0]
     mem = []
