@@ -170,8 +170,7 @@ class ScanPipeline:
             if self._last_points is not None and self.config.reference == 'previous':
                 self._target = self._reg.prepare_target(self._last_points)
             elif self.config.reference == 'local_map' and len(self.map):
-                self._map_changes, self._target_size = 0, len(self.map)
-                self._target_birth = self.map.grid.inserts - 1
+                self._renew_target()
                 self._target = self._prepare_map_target()
         return must_reset
 
@@ -212,10 +211,14 @@ class ScanPipeline:
         renew = self._target is None or self._map_changes > \
             self.config.local_map.rebuild_fraction * self._target_size
         if renew or (self.incremental and constrained):
-            self._map_changes, self._target_size = 0, len(self.map)
-            self._target_birth = self.map.grid.inserts - 1
+            self._renew_target()
         if renew or self.incremental:
             self._target = self._prepare_map_target()
+
+    def _renew_target(self) -> None:
+        """Let the target show the whole map as it is now; restart the change count."""
+        self._map_changes, self._target_size = 0, len(self.map)
+        self._target_birth = self.map.grid.inserts - 1
 
     def reset(self) -> None:
         """Forget the trajectory and the map; the next scan starts at ``initial_pose``."""
