@@ -40,11 +40,12 @@ def test_nearest_is_exact_within_the_radius(churned, radius):
     assert np.allclose(np.linalg.norm(g.points[j[hit]] - q[hit], axis=1), d[hit], atol=1e-12)
 
 
-def test_knn_matches_the_tree_within_the_radius(churned):
+@pytest.mark.parametrize('radius', [0.5, 1.0, 2.5])
+def test_knn_matches_the_tree_within_the_radius(churned, radius):
     g, rng = churned
     q = g.points[rng.choice(len(g), 1500, replace=False)]
-    d, j = g.knn(q, 8, 1.0)
-    d_ref, _ = cKDTree(g.points).query(q, k=8, distance_upper_bound=1.0)
+    d, j = g.knn(q, 8, radius)
+    d_ref, _ = cKDTree(g.points).query(q, k=8, distance_upper_bound=radius)
     assert np.array_equal(np.isfinite(d), np.isfinite(d_ref))
     ok = np.isfinite(d_ref)
     assert np.allclose(d[ok], d_ref[ok], atol=1e-12) and np.all(j[~ok] == -1)

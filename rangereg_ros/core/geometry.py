@@ -4,11 +4,13 @@ from __future__ import annotations
 
 from typing import Optional, Tuple
 
+import numba
 import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from .types import FloatArray, Normals, Points, Transform
+from .voxel_hash import neighbourhood_covariances
 
 
 PARALLEL_QUERY_MIN = 8000
@@ -196,40 +198,64 @@ class LocalFeatures:
                              self.covariances[rows], self.eigenvalues[rows], ev)
 
 
+@numba.njit(cache=True, parallel=True)
+def _eig3_closed_form(A):
+    """Per-row eigenvalues, smallest eigenvector and fallback flag (see symmetric_eig3)."""
+    n = A.shape[0]
+    evals = np.empty((n, 3))
+    vec = np.empty((n, 3))
+    bad = np.zeros(n, dtype=np.bool_)
+    for r in numba.prange(n):
+        a00, a11, a22 = A[r, 0, 0], A[r, 1, 1], A[r, 2, 2]
+        a01, a02, a12 = A[r, 0, 1], A[r, 0, 2], A[r, 1, 2]
+        q = (a00 + a11 + a22) / 3.0
+        p1 = a01 * a01 + a02 * a02 + a12 * a12
+        p2 = (a00 - q) ** 2 + (a11 - q) ** 2 + (a22 - q) ** 2 + 2.0 * p1
+        p = np.sqrt(p2 / 6.0)
+        s = p if p > 0 else 1.0
+        b00, b11, b22 = (a00 - q) / s, (a11 - q) / s, (a22 - q) / s
+        b01, b02, b12 = a01 / s, a02 / s, a12 / s
+        det = (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02)
+               + b02 * (b01 * b12 - b11 * b02))
+        phi = np.arccos(min(max(det / 2.0, -1.0), 1.0)) / 3.0
+        l_max = q + 2.0 * p * np.cos(phi)
+        l_min = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+        evals[r, 0], evals[r, 1], evals[r, 2] = l_min, 3.0 * q - l_max - l_min, l_max
+        # rows of A - l_min I; the eigenvector is the longest cross product of two of them
+        m00, m11, m22 = a00 - l_min, a11 - l_min, a22 - l_min
+        best = -1.0
+        vx = vy = vz = 0.0
+        for pair in range(3):
+            if pair == 0:      # rows 0 x 1
+                ux, uy, uz, wx, wy, wz = m00, a01, a02, a01, m11, a12
+            elif pair == 1:    # rows 0 x 2
+                ux, uy, uz, wx, wy, wz = m00, a01, a02, a02, a12, m22
+            else:              # rows 1 x 2
+                ux, uy, uz, wx, wy, wz = a01, m11, a12, a02, a12, m22
+            cx, cy, cz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
+            c2 = cx * cx + cy * cy + cz * cz
+            if c2 > best:
+                best, vx, vy, vz = c2, cx, cy, cz
+        nrm = np.sqrt(best)
+        scale = max(abs(l_max), 1e-300)
+        bad[r] = not (nrm > 1e-10 * scale * scale) or \
+            not (evals[r, 1] - evals[r, 0] > 1e-8 * scale)
+        if nrm > 0:
+            vx, vy, vz = vx / nrm, vy / nrm, vz / nrm
+        vec[r, 0], vec[r, 1], vec[r, 2] = vx, vy, vz
+    return evals, vec, bad
+
+
 def symmetric_eig3(A: FloatArray) -> Tuple[FloatArray, FloatArray]:
     """
     Eigenvalues (ascending) and the smallest eigenvector of symmetric 3x3 matrices.
 
     Closed-form eigenvalues from the characteristic cubic (Smith 1961), the eigenvector
-    as the largest cross product of two rows of ``A - lambda_0 I``; matrices whose
-    smallest eigenvalue is (nearly) repeated fall back to LAPACK.
+    as the largest cross product of two rows of ``A - lambda_0 I`` (a compiled kernel);
+    matrices whose smallest eigenvalue is (nearly) repeated fall back to LAPACK.
     """
-    a00, a11, a22 = A[:, 0, 0], A[:, 1, 1], A[:, 2, 2]
-    a01, a02, a12 = A[:, 0, 1], A[:, 0, 2], A[:, 1, 2]
-    q = (a00 + a11 + a22) / 3.0
-    p1 = a01 * a01 + a02 * a02 + a12 * a12
-    p2 = (a00 - q) ** 2 + (a11 - q) ** 2 + (a22 - q) ** 2 + 2.0 * p1
-    p = np.sqrt(p2 / 6.0)
-    safe = np.where(p > 0, p, 1.0)
-    b00, b11, b22 = (a00 - q) / safe, (a11 - q) / safe, (a22 - q) / safe
-    b01, b02, b12 = a01 / safe, a02 / safe, a12 / safe
-    det = (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02)
-           + b02 * (b01 * b12 - b11 * b02))
-    phi = np.arccos(np.clip(det / 2.0, -1.0, 1.0)) / 3.0
-    l_max = q + 2.0 * p * np.cos(phi)
-    l_min = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
-    evals = np.stack([l_min, 3.0 * q - l_max - l_min, l_max], axis=1)
-    M = A - l_min[:, None, None] * np.eye(3)
-    c = np.stack([np.cross(M[:, 0], M[:, 1]), np.cross(M[:, 0], M[:, 2]),
-                  np.cross(M[:, 1], M[:, 2])], axis=1)          # (N, 3 pairs, 3)
-    norms = np.einsum('npi,npi->np', c, c)
-    best = np.argmax(norms, axis=1)
-    rows = np.arange(len(A))
-    vec = c[rows, best]
-    nrm = np.sqrt(norms[rows, best])
-    scale = np.maximum(np.abs(evals[:, 2]), 1e-300)
-    bad = ~(nrm > 1e-10 * scale ** 2) | ~(evals[:, 1] - evals[:, 0] > 1e-8 * scale)
-    vec = vec / np.where(nrm > 0, nrm, 1.0)[:, None]
+    A = np.ascontiguousarray(A, dtype=np.float64).reshape(-1, 3, 3)
+    evals, vec, bad = _eig3_closed_form(A)
     if bad.any():
         w, v = np.linalg.eigh(A[bad])
         evals[bad] = w
@@ -253,10 +279,8 @@ def estimate_features(points: Points, k: int = 15, tree: Optional[cKDTree] = Non
     _, idx = tree.query(points, k=k, workers=workers or query_workers(n, k))
     if np.ptp(points[:, 2]) == 0.0:
         return _planar_features(points, idx, viewpoint)
-    nb = points[idx]                                   # (N, k, 3)
-    mean = nb.mean(axis=1, keepdims=True)
-    d = nb - mean
-    cov = np.matmul(d.transpose(0, 2, 1), d) / k
+    cov, _ = neighbourhood_covariances(np.ascontiguousarray(points, dtype=np.float64),
+                                       np.ascontiguousarray(idx.reshape(n, k), dtype=np.int64))
     evals, normals = symmetric_eig3(cov)
     evals = np.clip(evals, 0.0, None)
     vp = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=float)

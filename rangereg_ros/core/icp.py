@@ -174,11 +174,10 @@ class Registration:
             target_pts = as_points(target.sample_points(min(spacing, diag / 50.0)), 'target')
         else:
             target_pts = as_points(target, 'target')
-        n_given = len(target_pts)
-        target_pts, normals = _finite(target_pts, normals)
-        if index is not None and len(target_pts) != n_given:
-            raise ValueError('prepare_target: an index needs finite target points (it indexes '
-                             'the rows as given)')
+        if index is None:
+            target_pts, normals = _finite(target_pts, normals)
+        # an index (e.g. a voxel hash grid, which stores finite points only) covers exactly
+        # the rows as given: they are used as they are, without a pass over the whole map
         if len(target_pts) == 0:
             raise RegistrationError('the target has no finite points')
         f = c.features

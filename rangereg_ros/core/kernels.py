@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from . import metrics, voxel_hash
+from . import geometry, metrics, voxel_hash
 
 
 def warm_up() -> float:
@@ -23,6 +23,7 @@ def warm_up() -> float:
     voxel_hash.warm_up()
     eye = np.tile(np.eye(3), (2, 1, 1))
     metrics._gicp_system(np.zeros((2, 3)), np.ones((2, 3)), eye, eye, np.ones(2))
+    geometry.symmetric_eig3(eye)
     return time.perf_counter() - t0
 
 

@@ -190,15 +190,23 @@ def _scan_voxel(q, h, count, slots, points, best, arg, birth, max_birth):
     return best, arg
 
 
-@numba.njit(cache=True)
-def _nearest(queries, radius, edge, coords, state, count, slots, points, mask, birth,
+@numba.njit(cache=True, inline='always')
+def _face_gap(q, ci, cj, ck, edge):
+    """Distance from q to the nearest face of its own voxel (ci, cj, ck)."""
+    g = min(q[0] - ci * edge, (ci + 1) * edge - q[0])
+    g = min(g, q[1] - cj * edge, (cj + 1) * edge - q[1])
+    return max(min(g, q[2] - ck * edge, (ck + 1) * edge - q[2]), 0.0)
+
+
+@numba.njit(cache=True, parallel=True)
+def _nearest(queries, radius, edge, offs, coords, state, count, slots, points, mask, birth,
              max_birth):
     n = queries.shape[0]
     dist = np.full(n, np.inf)
     idx = np.full(n, -1, dtype=np.int64)
     r2 = radius * radius
     inv = 1.0 / edge
-    for qi in range(n):
+    for qi in numba.prange(n):
         q = queries[qi]
         best, arg = r2, -1
         # the query's own voxel first: its nearest point there prunes most neighbours
@@ -206,18 +214,18 @@ def _nearest(queries, radius, edge, coords, state, count, slots, points, mask, b
         h = _find(coords, state, ci, cj, ck, mask)
         if h >= 0:
             best, arg = _scan_voxel(q, h, count, slots, points, best, arg, birth, max_birth)
-        i0, j0, k0 = _cell(q, -radius, inv)
-        i1, j1, k1 = _cell(q, radius, inv)
-        for i in range(i0, i1 + 1):
-            for j in range(j0, j1 + 1):
-                for k in range(k0, k1 + 1):
-                    if (i == ci and j == cj and k == ck) or \
-                            _box_gap2(q, i, j, k, edge) > best:
-                        continue
-                    h = _find(coords, state, i, j, k, mask)
-                    if h >= 0:
-                        best, arg = _scan_voxel(q, h, count, slots, points, best, arg,
-                                                birth, max_birth)
+        face = _face_gap(q, ci, cj, ck, edge)
+        for o in range(offs.shape[0]):
+            lb = face + (offs[o, 3] - 1) * edge       # no voxel of this ring is nearer
+            if lb * lb > best:
+                break
+            i, j, k = ci + offs[o, 0], cj + offs[o, 1], ck + offs[o, 2]
+            if _box_gap2(q, i, j, k, edge) > best:
+                continue
+            h = _find(coords, state, i, j, k, mask)
+            if h >= 0:
+                best, arg = _scan_voxel(q, h, count, slots, points, best, arg, birth,
+                                        max_birth)
         if arg >= 0:
             dist[qi], idx[qi] = np.sqrt(best), arg
     return dist, idx
@@ -245,13 +253,13 @@ def _scan_voxel_k(q, h, count, slots, points, bd, bi, worst):
     return worst
 
 
-@numba.njit(cache=True)
-def _knn(queries, kk, radius, edge, coords, state, count, slots, points, mask):
+@numba.njit(cache=True, parallel=True)
+def _knn(queries, kk, radius, edge, offs, coords, state, count, slots, points, mask):
     n = queries.shape[0]
     dist = np.full((n, kk), np.inf)
     idx = np.full((n, kk), -1, dtype=np.int64)
     inv = 1.0 / edge
-    for qi in range(n):
+    for qi in numba.prange(n):
         q = queries[qi]
         bd = dist[qi]
         bi = idx[qi]
@@ -260,21 +268,45 @@ def _knn(queries, kk, radius, edge, coords, state, count, slots, points, mask):
         h = _find(coords, state, ci, cj, ck, mask)
         if h >= 0:
             worst = _scan_voxel_k(q, h, count, slots, points, bd, bi, worst)
-        i0, j0, k0 = _cell(q, -radius, inv)
-        i1, j1, k1 = _cell(q, radius, inv)
-        for i in range(i0, i1 + 1):
-            for j in range(j0, j1 + 1):
-                for k in range(k0, k1 + 1):
-                    if (i == ci and j == cj and k == ck) or \
-                            _box_gap2(q, i, j, k, edge) > worst:
-                        continue
-                    h = _find(coords, state, i, j, k, mask)
-                    if h >= 0:
-                        worst = _scan_voxel_k(q, h, count, slots, points, bd, bi, worst)
+        face = _face_gap(q, ci, cj, ck, edge)
+        for o in range(offs.shape[0]):
+            lb = face + (offs[o, 3] - 1) * edge
+            if lb * lb > worst:
+                break
+            i, j, k = ci + offs[o, 0], cj + offs[o, 1], ck + offs[o, 2]
+            if _box_gap2(q, i, j, k, edge) > worst:
+                continue
+            h = _find(coords, state, i, j, k, mask)
+            if h >= 0:
+                worst = _scan_voxel_k(q, h, count, slots, points, bd, bi, worst)
         for m in range(kk):
             if bi[m] >= 0:
                 bd[m] = np.sqrt(bd[m])
     return dist, idx
+
+
+_RINGS = {}
+
+
+def _ring_offsets(radius: float, edge: float) -> np.ndarray:
+    """
+    Voxel offsets (di, dj, dk, ring) around a query's own voxel, nearest rings first.
+
+    ``ring`` is the Chebyshev distance in voxels; every point of ring r is at least
+    (r - 1) edges plus the query's distance to its own voxel's faces away, so a search that
+    has found a neighbour nearer than that stops there. The offsets reach
+    ceil(radius / edge) voxels, all the voxels a ball of ``radius`` can touch.
+    """
+    reach = int(np.ceil(radius / edge))
+    offs = _RINGS.get(reach)
+    if offs is None:
+        r = np.arange(-reach, reach + 1)
+        d = np.stack(np.meshgrid(r, r, r, indexing='ij'), axis=-1).reshape(-1, 3)
+        ring = np.abs(d).max(axis=1)
+        order = np.argsort(ring, kind='stable')[1:]          # (0, 0, 0) is searched first
+        offs = np.ascontiguousarray(np.column_stack([d[order], ring[order]]), dtype=np.int64)
+        _RINGS[reach] = offs
+    return offs
 
 
 @numba.njit(cache=True)
@@ -446,14 +478,16 @@ class VoxelHashGrid:
         q = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
         r = self._radius(max_distance)
         limit = np.int64(max_birth if max_birth >= 0 else np.iinfo(np.int64).max)
-        return _nearest(q, r, self.edge, self._coords, self._state, self._count, self._slots,
-                        self._points, self._mask, self._birth, limit)
+        return _nearest(q, r, self.edge, _ring_offsets(r, self.edge), self._coords,
+                        self._state, self._count, self._slots, self._points, self._mask,
+                        self._birth, limit)
 
     def knn(self, queries: Points, k: int, max_distance: float
             ) -> Tuple[np.ndarray, np.ndarray]:
         """(N, k) distances (ascending) and rows of the k nearest within ``max_distance``."""
         q = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
-        return _knn(q, int(k), self._radius(max_distance), self.edge, self._coords,
+        r = self._radius(max_distance)
+        return _knn(q, int(k), r, self.edge, _ring_offsets(r, self.edge), self._coords,
                     self._state, self._count, self._slots, self._points, self._mask)
 
     def _radius(self, max_distance: float) -> float:
