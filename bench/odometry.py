@@ -101,6 +101,33 @@ def run_one(scans, preset: str, ovr, crosscheck: bool):
     return run_pipeline(iter(scans), configs, crosscheck=crosscheck, on_skip=lambda m: None)
 
 
+PAIR_REPEATS = 5
+
+
+def pair_spread(scans, preset: str, T_ref, shifts: int = 12) -> str:
+    """
+    The pair's error over shifted voxel grids: one pair is one draw of the sampling.
+
+    Both clouds are moved by the same random offset (< 0.5 m per axis) before the run, which
+    moves every voxel boundary but not the true relative pose (conjugated by the offset).
+    """
+    rng = np.random.default_rng(0)
+    err = []
+    for _ in range(shifts):
+        S = np.eye(4)
+        S[:3, 3] = rng.uniform(-0.5, 0.5, 3)
+        moved = [InputScan(s.index, s.stamp_s, s.points + S[:3, 3], None, s.name)
+                 for s in scans]
+        res = run_one(moved, preset, {'max_range': 100.0}, crosscheck=False)
+        dt, dr = transform_error(res.poses[-1], S @ T_ref @ np.linalg.inv(S))
+        err.append((dt, np.degrees(dr)))
+    e = np.array(err)
+    return (f'outdoor_pair: {preset} over {shifts} shifted voxel grids: median '
+            f'{np.median(e[:, 0]):.3f} m / {np.median(e[:, 1]):.3f} deg, worst '
+            f'{e[:, 0].max():.3f} m / {e[:, 1].max():.3f} deg; ms/scan: fastest of '
+            f'{PAIR_REPEATS} runs')
+
+
 def fmt_row(seq, method, ev_or_pair, ms, kiss_ms, n):
     ratio = ms / kiss_ms if kiss_ms and np.isfinite(kiss_ms) else float('nan')
     if isinstance(ev_or_pair, tuple):
@@ -168,13 +195,19 @@ def main() -> int:
                  InputScan(1, 0.1, source, None, 'source')]
         kiss = None
         for i, preset in enumerate(presets):
-            res = run_one(scans, preset, {'max_range': 100.0}, crosscheck=(i == 0))
+            # two scans time nothing reliably: the fastest of PAIR_REPEATS runs, each method
+            runs = [run_one(scans, preset, {'max_range': 100.0}, crosscheck=(i == 0))
+                    for _ in range(PAIR_REPEATS)]
+            res = runs[0]
+            ms = min(r.ms_per_scan for r in runs)
             dt, dr = transform_error(res.poses[-1], T_ref)
             if i == 0:
                 kdt, kdr = transform_error(res.kiss_poses[-1], T_ref)
-                kiss = ((kdt, np.degrees(kdr)), res.kiss_ms_per_scan)
-            print(fmt_row('outdoor_pair', preset, (dt, np.degrees(dr)), res.ms_per_scan,
-                          kiss[1], len(res.poses)))
+                kiss = ((kdt, np.degrees(kdr)), min(r.kiss_ms_per_scan for r in runs))
+            print(fmt_row('outdoor_pair', preset, (dt, np.degrees(dr)), ms, kiss[1],
+                          len(res.poses)))
+            if i == 0:
+                notes.append(pair_spread(scans, preset, T_ref))
         print(fmt_row('outdoor_pair', 'kiss-icp', kiss[0], kiss[1], kiss[1], 2))
         notes.append('outdoor_pair: error of the second pose vs small_gicp\'s reference '
                      'T_target_source (not survey ground truth; it and fast_gicp\'s differ by '

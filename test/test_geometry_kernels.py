@@ -1,10 +1,11 @@
-"""The compiled feature kernels against numpy and LAPACK (the slow references)."""
+"""The compiled feature and voxel-key kernels against numpy and LAPACK (the references)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 from rangereg_ros.core.geometry import estimate_features, symmetric_eig3
+from rangereg_ros.core.voxel import first_per_voxel, voxel_downsample, voxel_keys
 from scipy.spatial import cKDTree
 
 
@@ -51,3 +52,32 @@ def test_estimate_features_match_the_gathered_numpy_pca(k):
     assert np.allclose(f.eigenvalues, np.clip(w, 0, None), atol=1e-10)
     assert np.allclose(f.normals, n_ref, atol=1e-8)
     assert np.allclose(f.curvature, np.clip(w, 0, None)[:, 0] / w.sum(axis=1), atol=1e-10)
+
+
+def _sorted_groups(keys):
+    """Numpy reference: the rows of each voxel, by sorting the keys."""
+    order = np.argsort(keys, kind='stable')
+    ks = keys[order]
+    starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
+    return np.split(order, starts[1:])
+
+
+@pytest.mark.parametrize('edge', [0.05, 0.3, 2.0])
+def test_voxel_keys_and_downsampling_match_the_reference(edge):
+    rng = np.random.default_rng(4)
+    pts = np.concatenate([rng.uniform(-3, 3, (4000, 3)), rng.normal(0, 0.2, (2000, 3)),
+                          [[1e7, -1e7, 0.0]]])                     # beyond the key range
+    keys = voxel_keys(pts, edge)
+    groups = _sorted_groups(keys)
+    ijk = np.clip(np.floor(pts / edge).astype(np.int64), -(1 << 20), (1 << 20) - 1)
+    assert len(np.unique(keys)) == len(np.unique(ijk, axis=0)) == len(groups)
+    first = first_per_voxel(pts, edge)
+    assert np.all(np.diff(first) > 0) and np.array_equal(np.sort(keys[first]), np.unique(keys))
+    chosen = voxel_downsample(pts, edge)
+    assert np.all(np.diff(chosen) > 0) and len(chosen) == len(groups)
+    by_key = {int(keys[g[0]]): g for g in groups}
+    for r in chosen:                  # a point nearest its voxel's centroid (ties: any)
+        g = by_key.pop(int(keys[r]))
+        d = np.linalg.norm(pts[g] - pts[g].mean(axis=0), axis=1)
+        assert np.linalg.norm(pts[r] - pts[g].mean(axis=0)) <= d.min() + 1e-12
+    assert not by_key                 # one point in every voxel

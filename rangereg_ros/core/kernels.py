@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from . import geometry, metrics, voxel_hash
+from . import geometry, metrics, voxel, voxel_hash
 
 
 def warm_up() -> float:
@@ -24,6 +24,8 @@ def warm_up() -> float:
     eye = np.tile(np.eye(3), (2, 1, 1))
     metrics._gicp_system(np.zeros((2, 3)), np.ones((2, 3)), eye, eye, np.ones(2))
     geometry.symmetric_eig3(eye)
+    pts = np.array([[0.1, 0.2, 0.3], [0.2, 0.2, 0.2], [1.5, 0.0, 0.0]])
+    voxel.voxel_keys(pts, 1.0)
     return time.perf_counter() - t0
 
 

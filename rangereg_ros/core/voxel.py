@@ -7,6 +7,7 @@ stage, the models and the odometry's local map agree on which voxel a point is i
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from .types import Points
@@ -14,6 +15,19 @@ from .types import Points
 _KEY_BITS = 21
 _KEY_OFF = 1 << (_KEY_BITS - 1)
 _KEY_MASK = (1 << _KEY_BITS) - 1
+
+
+@numba.njit(cache=True)
+def _keys(points, inv):
+    n = points.shape[0]
+    out = np.empty(n, dtype=np.int64)
+    for r in range(n):
+        key = np.int64(0)
+        for a in range(3):
+            c = np.int64(np.floor(points[r, a] * inv)) + _KEY_OFF
+            key = (key << _KEY_BITS) | min(max(c, 0), _KEY_MASK)
+        out[r] = key
+    return out
 
 
 def voxel_keys(points: Points, voxel_size: float) -> np.ndarray:
@@ -24,34 +38,41 @@ def voxel_keys(points: Points, voxel_size: float) -> np.ndarray:
     same voxel gets the same key in every call, as a map needs) and exact within +-2^20
     voxels of the origin; coordinates beyond that are clamped to the outermost voxel.
     """
-    ijk = np.floor(np.asarray(points)[:, :3] * (1.0 / voxel_size)).astype(np.int64) + _KEY_OFF
-    np.clip(ijk, 0, _KEY_MASK, out=ijk)
-    return (ijk[:, 0] << (2 * _KEY_BITS)) | (ijk[:, 1] << _KEY_BITS) | ijk[:, 2]
+    p = np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float64)
+    return _keys(p, 1.0 / voxel_size)
 
 
-def _group_heads(sorted_keys: np.ndarray) -> np.ndarray:
-    head = np.ones(sorted_keys.shape[0], dtype=bool)
-    head[1:] = sorted_keys[1:] != sorted_keys[:-1]
-    return head
+def _sorted_groups(points: Points, voxel_size: float):
+    """(order sorting the points by voxel, start of each voxel's run in that order)."""
+    keys = voxel_keys(points, voxel_size)
+    order = np.argsort(keys)
+    ks = keys[order]
+    head = np.ones(ks.shape[0], dtype=bool)
+    head[1:] = ks[1:] != ks[:-1]
+    return order, np.flatnonzero(head)
 
 
 def first_per_voxel(points: Points, voxel_size: float) -> np.ndarray:
     """Return the indices (sorted) of one point in each voxel, any point of it."""
     if points.shape[0] == 0:
         return np.zeros(0, dtype=np.intp)
-    keys = voxel_keys(points, voxel_size)
-    order = np.argsort(keys)
-    return np.sort(order[_group_heads(keys[order])])
+    order, starts = _sorted_groups(points, voxel_size)
+    return np.sort(order[starts])
 
 
 def voxel_downsample(points: Points, voxel_size: float) -> np.ndarray:
-    """Return indices of one point per voxel: the point nearest its voxel's centroid (sorted)."""
+    """
+    Return indices of one point per voxel: the point nearest its voxel's centroid (sorted).
+
+    Grouping by sorting, not hashing: a compiled hash grouping (0.6 against 2.0 ms on 69,000
+    points) picks another of two equidistant points, and that alone turned the degeneracy
+    test's tunnel from 3 of 8 noise seeds held within 0.2 m to 1 of 8 (the tunnel's
+    information ratios hang on which points are kept; see issue 9's closing note).
+    """
     n = points.shape[0]
     if voxel_size <= 0 or n == 0:
         return np.arange(n)
-    keys = voxel_keys(points, voxel_size)
-    order = np.argsort(keys)
-    starts = np.flatnonzero(_group_heads(keys[order]))
+    order, starts = _sorted_groups(points, voxel_size)
     counts = np.diff(np.r_[starts, n])
     sp = points[order]
     centroids = np.add.reduceat(sp, starts, axis=0) / counts[:, None]
