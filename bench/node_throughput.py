@@ -185,11 +185,12 @@ def main() -> int:
     rclpy.init(args=[])   # our own argv (--set k:=v) is not ROS arguments
     node = rclpy.create_node('throughput_publisher', start_parameter_services=False)
     pub = node.create_publisher(PointCloud2, '/bench/points', qos_profile_sensor_data)
-    latencies, poses, diag, proc_ms = [], {}, {}, []
+    latencies, poses, diag, proc_ms, lat_stamps = [], {}, {}, [], []
 
     def on_pose(msg: PoseStamped) -> None:
         stamp = messages.stamp_to_sec(msg.header.stamp)
         latencies.append(time.time() - stamp)
+        lat_stamps.append(stamp)
         poses[round(stamp, 9)] = messages.pose_to_matrix(msg.pose)
 
     def on_diag(msg: DiagnosticArray) -> None:
@@ -298,6 +299,10 @@ def main() -> int:
     if lat.size:
         print(f'end-to-end latency ms: p50 {np.percentile(lat, 50):.1f}  '
               f'p95 {np.percentile(lat, 95):.1f}  max {lat.max():.1f}')
+        worst = np.argsort(-lat)[:6]
+        t_first = lat_stamps[0]
+        print('  slowest poses (ms at s into the run): ' + ', '.join(
+            f'{lat[i]:.0f} at {lat_stamps[i] - t_first:.1f}' for i in sorted(worst)))
     if proc_ms:
         pm = np.array(proc_ms)
         print(f'node processing time per scan (decode + align + map + publish; {len(pm)} '

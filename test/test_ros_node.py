@@ -454,7 +454,7 @@ def test_500k_point_cloud_is_aligned(make, rng):
 
 # --------------------------------------------------------------------------- real time
 def test_scans_arriving_faster_than_aligned_are_skipped_newest_first(make, rng):
-    h = make(FAST + [Parameter('qos.depth', value=10)])
+    h = make(FAST + [Parameter('qos.depth', value=10), Parameter('max_pending', value=1)])
     # small steps, so that any subset of scans can be aligned without a velocity estimate
     scans = [cloud(room_scan(0.3 * i, rng), 5.0 + 0.1 * i) for i in range(6)]
     # scan 0 first, aligned alone: it defines the odom frame (were it skipped, the newest
@@ -472,6 +472,28 @@ def test_scans_arriving_faster_than_aligned_are_skipped_newest_first(make, rng):
     assert messages.stamp_to_sec(h.got['pose'][-1].header.stamp) == pytest.approx(5.5)
     assert_transform_close(messages.pose_to_matrix(h.got['pose'][-1].pose),
                            invert(sensor_pose(0)) @ sensor_pose(1.5), 0.01, 0.1)
+
+
+def test_a_burst_within_max_pending_is_aligned_whole_and_in_order(make, rng):
+    # the default max_pending 2: one slow scan costs no scan; here 3 may wait
+    h = make(FAST + [Parameter('qos.depth', value=10), Parameter('max_pending', value=3)])
+    scans = [cloud(room_scan(0.3 * i, rng), 5.0 + 0.1 * i) for i in range(5)]
+    h.points_pub.publish(scans[0])
+    h.spin_until(lambda: h.node.stats['processed'] == 1)
+    for msg in scans[1:4]:       # 3 at once: all wait, none is skipped
+        h.points_pub.publish(msg)
+    h.spin_until(lambda: h.node.stats['received'] == 4)
+    assert h.node.wait_idle(30.0)
+    h.points_pub.publish(scans[4])
+    h.spin_until(lambda: h.node.stats['received'] == 5)
+    assert h.node.wait_idle(30.0)
+    h.spin_until(lambda: len(h.got['pose']) == 5)
+    s = h.node.stats
+    assert s['skipped'] == 0 and s['processed'] == 5
+    stamps = [messages.stamp_to_sec(p.header.stamp) for p in h.got['pose']]
+    assert stamps == pytest.approx([5.0, 5.1, 5.2, 5.3, 5.4])
+    assert_transform_close(messages.pose_to_matrix(h.got['pose'][-1].pose),
+                           invert(sensor_pose(0)) @ sensor_pose(1.2), 0.01, 0.1)
 
 
 def test_use_sim_time_follows_clock(make, rng):

@@ -38,6 +38,9 @@ NODE_SPECS: List[ParamSpec] = [
     ParamSpec('qos.reliability', str, 'best_effort', 'input QoS reliability (sensor data QoS '
               'is best_effort)', choices=('best_effort', 'reliable')),
     ParamSpec('qos.depth', int, 5, 'input QoS history depth', range=(1, 1000)),
+    ParamSpec('max_pending', int, 2, 'scans that may wait for the aligner; when one more '
+              'arrives the oldest waiting scan is skipped (1: only the newest waits, lowest '
+              'latency; 2 rides out one slow scan without a loss)', range=(1, 100)),
     ParamSpec('max_input_points', int, 2000000, 'larger clouds are dropped',
               range=(1, 100000000)),
     ParamSpec('path.max_length', int, 5000, 'poses kept in ~/path', range=(1, 10000000)),

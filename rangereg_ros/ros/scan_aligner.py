@@ -27,10 +27,12 @@ Frames: scans are registered in their own (sensor) frame; with ``X = T_base_sens
 :mod:`rangereg_ros.odometry.frames`). The first scan waits up to ``extrinsic.timeout`` for
 ``X``; then identity is used with one warning naming the frame pair.
 
-Real time: the subscription callback only stores the newest message; one worker thread
-aligns it. A scan that arrives while another waits replaces it and is counted as skipped,
-so there is never a queue to fall behind on. For large clouds across processes, select the
-shipped Fast DDS profile: ``export FASTRTPS_DEFAULT_PROFILES_FILE=<prefix>/share/rangereg_ros/
+Real time: the subscription callback only queues the message; one worker thread aligns the
+queued scans in order. At most ``max_pending`` scans wait: when another arrives the oldest
+waiting one is dropped and counted as skipped, so the node never falls more than
+``max_pending`` scans behind. The default 2 absorbs one slow scan (at 10 Hz, one that takes
+up to 200 ms) without losing a scan; 1 keeps only the newest (lowest latency). For large
+clouds across processes, select the shipped Fast DDS profile: ``export FASTRTPS_DEFAULT_PROFILES_FILE=<prefix>/share/rangereg_ros/
 config/fastdds_large_clouds.xml``.
 """
 
@@ -89,7 +91,7 @@ class ScanAligner(Node):
         super().__init__(node_name, **kwargs)
         self._lock = threading.RLock()          # guards the pipeline and the trajectory
         self._cv = threading.Condition()        # guards the pending-message slot
-        self._pending = None
+        self._pending: deque = deque()      # scans waiting for the worker, oldest first
         self._busy = False
         self._stop = False
         self.stats: Dict[str, int] = {'received': 0, 'processed': 0, 'skipped': 0,
@@ -224,22 +226,23 @@ class ScanAligner(Node):
 
     # ------------------------------------------------------------------ input
     def _offer(self, msg) -> None:
-        """Subscription callback: keep only the newest message for the worker."""
+        """Subscription callback: queue the message; beyond ``max_pending`` the oldest goes."""
         with self._cv:
             self.stats['received'] += 1
-            if self._pending is not None:
+            self._pending.append(msg)
+            while len(self._pending) > int(self.configs.node['max_pending']):
+                self._pending.popleft()
                 self.stats['skipped'] += 1
-            self._pending = msg
             self._cv.notify()
 
     def _work(self) -> None:
         while True:
             with self._cv:
-                while self._pending is None and not self._stop:
+                while not self._pending and not self._stop:
                     self._cv.wait()
                 if self._stop:
                     return
-                msg, self._pending = self._pending, None
+                msg = self._pending.popleft()
                 self._busy = True
             try:
                 self._handle(msg)
@@ -255,7 +258,7 @@ class ScanAligner(Node):
         """Block until no message is pending or being processed (tests, benchmarks)."""
         deadline = time.monotonic() + timeout
         with self._cv:
-            while self._pending is not None or self._busy:
+            while self._pending or self._busy:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return False
