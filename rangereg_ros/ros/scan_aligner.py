@@ -31,9 +31,10 @@ Real time: the subscription callback only queues the message; one worker thread 
 queued scans in order. At most ``max_pending`` scans wait: when another arrives the oldest
 waiting one is dropped and counted as skipped, so the node never falls more than
 ``max_pending`` scans behind. The default 2 absorbs one slow scan (at 10 Hz, one that takes
-up to 200 ms) without losing a scan; 1 keeps only the newest (lowest latency). For large
-clouds across processes, select the shipped Fast DDS profile: ``export FASTRTPS_DEFAULT_PROFILES_FILE=<prefix>/share/rangereg_ros/
-config/fastdds_large_clouds.xml``.
+up to 200 ms) without losing a scan; 1 keeps only the newest (lowest latency).
+
+For large clouds across processes, select the shipped Fast DDS profile: ``export
+FASTRTPS_DEFAULT_PROFILES_FILE=<prefix>/share/rangereg_ros/config/fastdds_large_clouds.xml``.
 """
 
 from __future__ import annotations
