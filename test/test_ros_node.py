@@ -265,6 +265,7 @@ def test_explicit_parameters_override_the_preset(make):
     ('solver', 'svd', 'svd'),                       # incompatible with point_to_plane
     ('input', 'laser_scan', 'read-only'),
     ('qos.reliability', 'sometimes', 'read-only'),
+    ('python.switch_interval', 0.001, 'read-only'),   # set once, in main(), for the process
     ('diagnostics.warn_fitness', 2.0, 'diagnostics.warn_fitness'),
     ('crosscheck.threshold', -1.0, 'crosscheck.threshold'),
 ])

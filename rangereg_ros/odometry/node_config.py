@@ -41,6 +41,10 @@ NODE_SPECS: List[ParamSpec] = [
     ParamSpec('max_pending', int, 2, 'scans that may wait for the aligner; when one more '
               'arrives the oldest waiting scan is skipped (1: only the newest waits, lowest '
               'latency; 2 rides out one slow scan without a loss)', range=(1, 100)),
+    ParamSpec('python.switch_interval', float, 0.0002, 'Python thread switch interval of '
+              'the node process [s] (sys.setswitchinterval; Python\'s default 0.005 lets the '
+              'executor threads hold the aligner back by 5 ms at each hand-over of the GIL)',
+              range=(1e-6, 0.1)),
     ParamSpec('max_input_points', int, 2000000, 'larger clouds are dropped',
               range=(1, 100000000)),
     ParamSpec('path.max_length', int, 5000, 'poses kept in ~/path', range=(1, 10000000)),
@@ -97,7 +101,8 @@ NODE_SPECS: List[ParamSpec] = [
 ]
 
 #: Node parameters fixed at start-up (the subscriptions depend on them).
-READ_ONLY = ('input', 'qos.reliability', 'qos.depth', 'initial_guess.topic')
+READ_ONLY = ('input', 'qos.reliability', 'qos.depth', 'initial_guess.topic',
+             'python.switch_interval')
 
 
 @dataclass

@@ -697,6 +697,11 @@ def main(args: Optional[List[str]] = None) -> int:
         # load the compiled kernels now (from numba's disk cache, which `make` fills) rather
         # than on the first scan; a cold cache compiles them here, once
         node.get_logger().info(f'numba kernels ready in {kernels.warm_up():.2f} s')
+        # The worker's numpy calls release the GIL, and the executor threads wake on every DDS
+        # event; with Python's default 5 ms switch interval the worker waited up to 5 ms to
+        # get the GIL back after each release, and scans took 0.3-0.9 s in bursts (10-50 of
+        # 1200-3000 skipped in bench/node_throughput.py; 0 with 0.2 ms, see the README).
+        sys.setswitchinterval(float(node.configs.node['python.switch_interval']))
         executor = MultiThreadedExecutor(num_threads=2)
         executor.add_node(node)
         try:
