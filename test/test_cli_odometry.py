@@ -60,6 +60,32 @@ def test_odometry_folder_skips_a_bad_scan(sim_bag, tmp_path, capsys):
     assert np.linalg.norm(est.poses[-1, :3, 3] - gt[3, :3, 3]) < 0.05
 
 
+@pytest.mark.parametrize('binary', [True, False])
+def test_odometry_folder_ignores_the_metadata_beside_the_scans(sim_bag, tmp_path, capsys,
+                                                               binary):
+    _, seq = sim_bag
+    folder = tmp_path / 'scans'
+    folder.mkdir()
+    stamps, gt = seq.ground_truth()
+    for sc in list(seq.scans())[:4]:
+        if binary:
+            write_ply(folder / f'{sc.index:03d}.ply', sc.points)
+        else:
+            np.savetxt(folder / f'{sc.index:03d}.txt', sc.points)
+    # numeric files that would read as clouds of 3+ columns: KITTI poses, times, calibration
+    np.savetxt(folder / 'poses.txt', gt[:4, :3].reshape(4, 12))
+    np.savetxt(folder / 'times.txt', np.c_[stamps[:4], stamps[:4], stamps[:4]])
+    (folder / 'calib.txt').write_text('P0: 1 0 0 0 0 1 0 0 0 0 1 0\n')
+    out = tmp_path / 'f.kitti'
+    assert main(['odometry', str(folder), '--out', str(out), '--format', 'kitti', '--quiet',
+                 '--set', 'max_range=30.0']) == 0
+    cap = capsys.readouterr()
+    assert '4 of 4 scans aligned' in cap.out and 'skipped' not in cap.err
+    est = read_trajectory(out)
+    assert len(est) == 4
+    assert np.linalg.norm(est.poses[-1, :3, 3] - gt[3, :3, 3]) < 0.05
+
+
 @pytest.mark.parametrize('args,needle', [
     (['nope_dir'], 'nope_dir'),
     (['BAG', '--topic', '/missing'], 'no topic /missing'),

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+import re
 import time
 from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Tuple
 import warnings
@@ -24,7 +25,7 @@ from rangereg_ros.bag import (bag_topics, is_bag, LASERSCAN, read_poses, read_sc
                               scan_topic)
 from rangereg_ros.carmen import is_carmen, monotonic_stamps, pose2d_to_matrix, read_carmen
 from rangereg_ros.core.geometry import transform_points
-from rangereg_ros.core.io import CLOUD_EXTENSIONS, read_cloud
+from rangereg_ros.core.io import CLOUD_EXTENSIONS, read_cloud, TEXT_EXTENSIONS
 from rangereg_ros.core.types import FileFormatError, RegistrationError
 from rangereg_ros.eval.crosscheck import KissIcpCrosscheck
 from rangereg_ros.eval.trajectory import Evaluation, evaluate, read_trajectory, Trajectory
@@ -82,15 +83,31 @@ def _warn(msg: str) -> None:
 # Inputs
 # --------------------------------------------------------------------------------------------
 
+#: stems of text files that a folder of text scans holds beside them and that are no scans
+_METADATA_NAME = re.compile(r'^(poses?|times?|timestamps?|stamps?|calib(ration)?|'
+                            r'ground_?truth|gt|tracks?|readme|provenance|metadata)([_.-].*)?$',
+                            re.IGNORECASE)
+
+
 def folder_scans(folder: Path, scan_rate: float) -> Tuple[int, Iterator[InputScan]]:
     """
     List a folder's scans (sorted by name) and read them lazily with the core reader.
+
+    Text files are scans only in a folder of text scans, and there not when their names say
+    they are metadata (``poses.txt``, ``times.txt``, ``calib.txt``, ``ground_truth.csv``, ...).
 
     Scan ``i`` is stamped ``i / scan_rate``; an unreadable file yields an
     :class:`InputScan` with ``error`` set.
     """
     exts = {e.lower() for e in CLOUD_EXTENSIONS}
     files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in exts)
+    text = {e.lower() for e in TEXT_EXTENSIONS}
+    if any(p.suffix.lower() not in text for p in files):
+        # binary scans (KITTI .bin, .pcd, .ply): the text files beside them are metadata
+        # (poses.txt, times.txt, calib.txt), not scans
+        files = [p for p in files if p.suffix.lower() not in text]
+    else:
+        files = [p for p in files if not _METADATA_NAME.match(p.stem)]
     if not files:
         raise FileFormatError(f'{folder}: no scan files ({", ".join(sorted(exts))})')
 
