@@ -198,6 +198,23 @@ def _face_gap(q, ci, cj, ck, edge):
     return max(min(g, q[2] - ck * edge, (ck + 1) * edge - q[2]), 0.0)
 
 
+@numba.njit(cache=True, inline='always')
+def _ring_slot(q, ci, cj, ck, face, edge, offs, o, bound, coords, state, mask):
+    """
+    Table slot of the voxel at offset ``o`` from the query's, or -1 (skip it), or -2 (stop).
+
+    -1: no point of it is nearer than ``bound`` (squared) or it is empty; -2: no voxel of
+    this ring or a later one can be.
+    """
+    lb = face + (offs[o, 3] - 1) * edge           # no voxel of this ring is nearer
+    if lb > 0.0 and lb * lb > bound:
+        return -2
+    i, j, k = ci + offs[o, 0], cj + offs[o, 1], ck + offs[o, 2]
+    if _box_gap2(q, i, j, k, edge) > bound:
+        return -1
+    return _find(coords, state, i, j, k, mask)
+
+
 @numba.njit(cache=True, parallel=True)
 def _nearest(queries, radius, edge, offs, coords, state, count, slots, points, mask, birth,
              max_birth):
@@ -209,20 +226,12 @@ def _nearest(queries, radius, edge, offs, coords, state, count, slots, points, m
     for qi in numba.prange(n):
         q = queries[qi]
         best, arg = r2, -1
-        # the query's own voxel first: its nearest point there prunes most neighbours
         ci, cj, ck = _cell(q, 0.0, inv)
-        h = _find(coords, state, ci, cj, ck, mask)
-        if h >= 0:
-            best, arg = _scan_voxel(q, h, count, slots, points, best, arg, birth, max_birth)
         face = _face_gap(q, ci, cj, ck, edge)
         for o in range(offs.shape[0]):
-            lb = face + (offs[o, 3] - 1) * edge       # no voxel of this ring is nearer
-            if lb * lb > best:
+            h = _ring_slot(q, ci, cj, ck, face, edge, offs, o, best, coords, state, mask)
+            if h == -2:
                 break
-            i, j, k = ci + offs[o, 0], cj + offs[o, 1], ck + offs[o, 2]
-            if _box_gap2(q, i, j, k, edge) > best:
-                continue
-            h = _find(coords, state, i, j, k, mask)
             if h >= 0:
                 best, arg = _scan_voxel(q, h, count, slots, points, best, arg, birth,
                                         max_birth)
@@ -265,18 +274,11 @@ def _knn(queries, kk, radius, edge, offs, coords, state, count, slots, points, m
         bi = idx[qi]
         worst = radius * radius
         ci, cj, ck = _cell(q, 0.0, inv)
-        h = _find(coords, state, ci, cj, ck, mask)
-        if h >= 0:
-            worst = _scan_voxel_k(q, h, count, slots, points, bd, bi, worst)
         face = _face_gap(q, ci, cj, ck, edge)
         for o in range(offs.shape[0]):
-            lb = face + (offs[o, 3] - 1) * edge
-            if lb * lb > worst:
+            h = _ring_slot(q, ci, cj, ck, face, edge, offs, o, worst, coords, state, mask)
+            if h == -2:
                 break
-            i, j, k = ci + offs[o, 0], cj + offs[o, 1], ck + offs[o, 2]
-            if _box_gap2(q, i, j, k, edge) > worst:
-                continue
-            h = _find(coords, state, i, j, k, mask)
             if h >= 0:
                 worst = _scan_voxel_k(q, h, count, slots, points, bd, bi, worst)
         for m in range(kk):
@@ -290,7 +292,7 @@ _RINGS = {}
 
 def _ring_offsets(radius: float, edge: float) -> np.ndarray:
     """
-    Voxel offsets (di, dj, dk, ring) around a query's own voxel, nearest rings first.
+    Voxel offsets (di, dj, dk, ring) from a query's own voxel (ring 0), nearest rings first.
 
     ``ring`` is the Chebyshev distance in voxels; every point of ring r is at least
     (r - 1) edges plus the query's distance to its own voxel's faces away, so a search that
@@ -303,7 +305,7 @@ def _ring_offsets(radius: float, edge: float) -> np.ndarray:
         r = np.arange(-reach, reach + 1)
         d = np.stack(np.meshgrid(r, r, r, indexing='ij'), axis=-1).reshape(-1, 3)
         ring = np.abs(d).max(axis=1)
-        order = np.argsort(ring, kind='stable')[1:]          # (0, 0, 0) is searched first
+        order = np.argsort(ring, kind='stable')   # (0, 0, 0) first: the query's own voxel
         offs = np.ascontiguousarray(np.column_stack([d[order], ring[order]]), dtype=np.int64)
         _RINGS[reach] = offs
     return offs
