@@ -55,7 +55,8 @@ def test_nonrigid_soft_assignment_recovers_a_smooth_warp():
     rng = np.random.default_rng(1)
     x = rng.uniform(-1, 1, (300, 2))
     y = x + 0.3 * np.c_[np.sin(2 * x[:, 1]), np.cos(2 * x[:, 0])]
-    W, s2, n = soft_assignment_field(x, y, x[::5], 1.0, 0.01, outlier=0.0, iterations=150)
+    W, s2, n, _, _ = soft_assignment_field(x, y, x[::5], 1.0, 0.01, outlier=0.0,
+                                           iterations=150)
     from rangereg_ros.core.nonrigid_soft import gaussian_basis
     moved = x + gaussian_basis(x, x[::5], 1.0) @ W
     err = np.linalg.norm(moved - y, axis=1).mean()
@@ -80,7 +81,8 @@ def test_nonrigid_large_bend_recovered():
     # no motion 0.25 m; pycpd about 0.04 m on the 2000-point bench
     assert est.start_ == 'soft'
     assert err < 0.03 and err < 0.6 * err_plain, (err, err_plain, none)
-    assert est.stretch_ is not None and est.stretch_ < 0.08    # bending: held isometric
+    # bending: judged isometric (held by the isometric prior)
+    assert est.stretch_ is not None and est.stretch_ < est.config_.stretch_threshold
 
 
 def test_nonrigid_stretch_detected_and_not_held_isometric():

@@ -194,7 +194,7 @@ class MotionConfig:
                'which fix the stretch themselves) or curvature (K/K\' where both are '
                'reliable, no term elsewhere; noisy on real scans)',
         'choices': _DILATION_TARGETS})
-    stretch_threshold: float = field(default=0.08, metadata={
+    stretch_threshold: float = field(default=0.15, metadata={
         'doc': 'dilation_target=auto: |median dilation - 1| of the coarse field above which '
                'the surface is taken to stretch', 'range': (0.0, None)})
     soft_stage: bool = field(default=True, metadata={
@@ -211,7 +211,7 @@ class MotionConfig:
     soft_tangential: float = field(default=1.0, metadata={
         'doc': 'factor on tangential_weight for the fine levels started from the coarse '
                'field', 'range': (0.0, None)})
-    soft_points: int = field(default=1000, metadata={
+    soft_points: int = field(default=2000, metadata={
         'doc': 'points per surface in the coarse soft-assignment stage (random subset)',
         'range': (20, 20000)})
     soft_centres: int = field(default=60, metadata={
@@ -219,13 +219,18 @@ class MotionConfig:
     soft_beta: float = field(default=2.0, metadata={
         'doc': 'RBF width of the coarse stage in units of the RMS radius of the before-surface',
         'range': (0.01, 100.0)})
-    soft_smoothness: float = field(default=0.1, metadata={
+    soft_smoothness: float = field(default=2.0, metadata={
         'doc': 'motion coherence weight of the coarse stage (CPD lambda)',
         'range': (0.0, None)})
     soft_outlier: float = field(default=0.05, metadata={
         'doc': 'uniform outlier weight of the coarse stage (CPD w)', 'range': (0.0, 0.99)})
     soft_iterations: int = field(default=40, metadata={
         'doc': 'EM iterations of the coarse stage', 'range': (1, 1000)})
+    soft_floor: float = field(default=1.0, metadata={
+        'doc': 'the coarse stage keeps its field from the iteration where the annealed '
+               'standard deviation falls to this many sample spacings (0: the last '
+               'iteration); below it the soft assignment of independent samplings fits '
+               'sampling noise and shrinks the field', 'range': (0.0, 100.0)})
     exact_factor: float = field(default=0.2, metadata={
         'doc': 'skip the fine levels when the coarse stage\'s final sigma is below this '
                'fraction of the sample spacing (the two sets are the same samples, moved)',
@@ -932,10 +937,14 @@ def _soft_stage(bn: FloatArray, an: FloatArray, rng: np.random.Generator,
     xs = bn[_subset(rng, bn.shape[0], cfg.soft_points)]
     ys = an[_subset(rng, an.shape[0], cfg.soft_points)]
     cn = xs[_farthest_points(xs, cfg.soft_centres, rng)]
-    W, s2, n_it = soft_assignment_field(xs, ys, cn, cfg.soft_beta, cfg.soft_smoothness,
-                                        outlier=cfg.soft_outlier,
-                                        iterations=cfg.soft_iterations)
     spacing = float(np.mean(cKDTree(ys).query(ys, k=2)[0][:, 1]))
+    W, s2, n_it, W_kept, s2_kept = soft_assignment_field(
+        xs, ys, cn, cfg.soft_beta, cfg.soft_smoothness, outlier=cfg.soft_outlier,
+        iterations=cfg.soft_iterations, keep_sigma=cfg.soft_floor * spacing)
+    if not np.sqrt(s2) < cfg.exact_factor * spacing:
+        # Independent samplings: the field where the annealed variance reached the
+        # spacing (below it the mixture shrinks the surface; the fine levels go on).
+        W, s2 = W_kept, s2_kept
     return (cn, cfg.soft_beta, False, W), n_it, s2, spacing
 
 

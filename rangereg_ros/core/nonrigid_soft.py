@@ -148,7 +148,8 @@ def gaussian_basis(x: FloatArray, c: FloatArray, s: float) -> FloatArray:
 
 def soft_assignment_field(x: FloatArray, y: FloatArray, centres: FloatArray, beta: float,
                           lam: float, outlier: float = 0.05, iterations: int = 60,
-                          tolerance: float = 1e-5) -> Tuple[FloatArray, float, int]:
+                          tolerance: float = 1e-5, keep_sigma: float = 0.0
+                          ) -> Tuple[FloatArray, float, int, FloatArray, float]:
     """
     Fit a Gaussian-RBF field moving points ``x`` onto ``y`` by EM with soft assignments.
 
@@ -157,7 +158,12 @@ def soft_assignment_field(x: FloatArray, y: FloatArray, centres: FloatArray, bet
     normalised over m with a uniform outlier term of weight ``outlier``; M-step: the
     regularised weighted least squares of the module docstring; variance update: the
     weighted mean squared distance (eq. (20) / EM-ICP), which anneals the assignment from
-    global to local. Returns ``(W, s^2, iterations done)``.
+    global to local. Returns ``(W, s^2, iterations done, W_kept, s^2_kept)``: the last
+    two are the field and variance of the first iteration whose ``s`` fell to
+    ``keep_sigma`` (the final ones when it never did, or with ``keep_sigma=0``). Below
+    about the sample spacing the soft assignment of two independent samplings fits their
+    sampling noise, and its mixture shrinks the field along the surface; the caller keeps
+    the final field only where the sets turn out to be the same samples, moved.
     """
     m, dim = x.shape
     n = y.shape[0]
@@ -170,6 +176,7 @@ def soft_assignment_field(x: FloatArray, y: FloatArray, centres: FloatArray, bet
     yy = np.sum(y * y, axis=1)
     done = 0
     q_prev = np.inf
+    kept: Optional[Tuple[FloatArray, float]] = None
     for done in range(1, iterations + 1):
         d2 = np.maximum(np.sum(T * T, axis=1)[:, None] + yy[None, :] - 2.0 * T @ y.T, 0.0)
         P = np.exp(-d2 / (2.0 * s2))
@@ -193,7 +200,11 @@ def soft_assignment_field(x: FloatArray, y: FloatArray, centres: FloatArray, bet
         q = (float(Pt1 @ yy) - 2.0 * float(np.sum(PY * T))
              + float(P1 @ np.sum(T * T, axis=1))) / (Np * dim)
         s2 = max(q, 1e-10)
+        if kept is None and keep_sigma > 0 and s2 <= keep_sigma ** 2:
+            kept = (W, s2)
         if abs(q_prev - q) < tolerance * max(q, 1e-12) or s2 <= 1e-10:
             break
         q_prev = q
-    return W, s2, done
+    if kept is None:
+        kept = (W, s2)
+    return W, s2, done, kept[0], kept[1]
