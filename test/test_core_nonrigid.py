@@ -229,10 +229,16 @@ def test_core_nonrigid_motionless_uneven_surface_gives_no_motion(field_fit):
     after[:, 0] = 2.0 * np.sqrt(rng.uniform(0.0, 1.0, 1500)) - 1.0
     after[:, 2] = 0.2 * np.sin(2 * after[:, 0]) * np.cos(2 * after[:, 1])
     kw = dict(max_centres=80, max_fit_points=1500, iterations=30)
-    free = NonrigidMotion(zero_motion_check=False, **kw).fit(before, after)
+    free = NonrigidMotion(zero_motion_check=False, still_weight=0.0, coarse_tangential=0.0,
+                          **kw).fit(before, after)
+    held = NonrigidMotion(zero_motion_check=False, **kw).fit(before, after)
     checked = NonrigidMotion(**kw).fit(before, after)
     drift = np.linalg.norm(free.result_.displacement, axis=1).mean()
     assert drift > 0.003, drift       # sampling alone makes the free field slide
+    # the still prior holds most of it (the surfaces coincide everywhere) ...
+    held_drift = np.linalg.norm(held.result_.displacement, axis=1).mean()
+    assert held_drift < 0.5 * drift, (held_drift, drift)
+    # ... and the check discards the rest
     assert checked.zero_motion_
     assert np.abs(checked.result_.displacement).max() < 1e-12
     assert np.abs(checked.predict(before[:10])).max() < 1e-12

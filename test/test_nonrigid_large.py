@@ -121,12 +121,14 @@ def test_nonrigid_localised_motion_does_not_slide_the_rest():
     still = np.linalg.norm(gt - b, axis=1) < 1e-3
     kw = dict(max_centres=80, iterations=24)
     est = NonrigidMotion(**kw).fit(b, a)
-    free = NonrigidMotion(coarse_tangential=0.0, **kw).fit(b, a)
+    # free: neither the coarse levels' tangential penalty nor the still prior
+    free = NonrigidMotion(coarse_tangential=0.0, still_weight=0.0, **kw).fit(b, a)
     slide = np.linalg.norm(est.result_.displacement[still], axis=1).mean()
     slide_free = np.linalg.norm(free.result_.displacement[still], axis=1).mean()
     assert slide < 0.7 * slide_free, (slide, slide_free)
     e = np.linalg.norm(est.result_.moved - gt, axis=1).mean()
     e_free = np.linalg.norm(free.result_.moved - gt, axis=1).mean()
-    # better than the free field, though still not below no motion (0.0055): the sampling
-    # bias of the moving part remains (see the README's limitations)
+    # better than the free field (0.015) and, since the still prior, just below no motion
+    # (0.0053 against 0.0055): the bump's own sampling bias remains
     assert e < e_free, (e, e_free)
+    assert e < np.linalg.norm(b - gt, axis=1).mean(), e

@@ -53,11 +53,16 @@ The coarse levels pay it too (``coarse_tangential``), but only where the surface
 coincide: where the zero-motion point-to-plane distance, averaged over a neighbourhood, is
 within about ``still_factor`` times that between neighbouring samples of the after-surface
 itself, the data demand no motion, and a localised motion (a smile) must not drag the rest
-of the surface sideways; regions that do move keep their tangential freedom. At the end
-the field is kept only if it lowers the symmetric point-to-plane distance between the
-surfaces below that of no motion (``zero_motion_check``): otherwise the surfaces coincide
-within the sampling spacing and the fitted field explains nothing but sampling noise.
-Neither applies to given correspondences.
+of the surface sideways; regions that do move keep their tangential freedom. In those
+still regions the finer levels pay for the tangential part of the whole motion rather
+than of their increment, so they cancel what the wide coarse kernels carried there from
+the moving region, and a still prior (``still_weight``) pulls the whole motion, along the
+normal too, to zero: a field with hundreds of weights otherwise fits the sampling noise of
+two independent samplings there. At the end the field is kept only if it lowers the
+symmetric point-to-plane distance between the surfaces by more than ``zero_motion_margin``
+below that of no motion (``zero_motion_check``): otherwise the surfaces coincide within
+the sampling spacing and the fitted field explains nothing but sampling noise. None of
+this applies to given correspondences.
 
 ``method='full'`` uses the exact relations above (the dilation one linearised by
 Gauss-Newton at every iteration). ``method='small_deformation'`` uses their first-order
@@ -172,10 +177,23 @@ class MotionConfig:
                '(tangential_levels), applied only where the surfaces already coincide '
                '(see still_factor)', 'range': (0.0, None)})
     still_factor: float = field(default=0.75, metadata={
-        'doc': 'a point is still where its neighbourhood\'s zero-motion point-to-plane distance '
-               'is within about this multiple of that between neighbouring samples of the '
-               'after-surface (median)',
+        'doc': 'a point is still where its neighbourhood\'s mean zero-motion point-to-plane '
+               'distance is within about this multiple of the mean distance between '
+               'neighbouring samples of the after-surface itself',
         'range': (0.1, 100.0)})
+    still_neighbors: int = field(default=100, metadata={
+        'doc': 'fit points over which the zero-motion distance of the still test is averaged: '
+               'wide enough that a region moving along itself, whose distance is small here '
+               'and there, is not taken for still', 'range': (1, 10000)})
+    still_weight: float = field(default=100.0, metadata={
+        'doc': 'weight of the still prior: the whole motion (not only its tangential part) '
+               'is pulled to zero where the surfaces are still (see still_factor), so that '
+               'sampling noise and the wide kernels of a nearby moving region do not move '
+               'them (0: off)', 'range': (0.0, None)})
+    zero_motion_margin: float = field(default=0.01, metadata={
+        'doc': 'zero_motion_check keeps the field only when it lowers the distance by more '
+               'than this fraction: any fit with hundreds of weights lowers it a little by '
+               'fitting sampling noise', 'range': (0.0, 0.5)})
     normal_weight: float = field(default=0.05, metadata={
         'doc': 'weight of the normal relationship n_after . (r + J r) = 0',
         'range': (0.0, None)})
@@ -635,9 +653,18 @@ class NonrigidMotion:
                     # given pairs do constrain the tangential motion).
                     w_tan = tan_weight * (1.0 if li >= cfg.tangential_levels
                                           else cfg.coarse_tangential * still)
+                    # Where the surfaces are still, the penalty is on the tangential part of
+                    # the whole motion, so that a finer level cancels what the wide kernels
+                    # of the coarser ones carried there from a moving region; elsewhere on
+                    # this level's increment.
                     if np.any(w_tan > 0) and pairs is None:
+                        cancel = still if li >= cfg.tangential_levels else 0.0
                         for r in tans:
-                            _add_kron(H, rhs, [(Bb, r)], np.zeros(Bb.shape[0]), w_tan * wk)
+                            tgt = -cancel * np.einsum('ni,ni->n', r, fixed[0])
+                            _add_kron(H, rhs, [(Bb, r)], tgt, w_tan * wk)
+                    # Still prior: no motion at all where the data demand none.
+                    if cfg.still_weight > 0 and pairs is None:
+                        _add_point_to_point(H, rhs, Bb, -fixed[0], cfg.still_weight * still * wk)
                     # Smoothness (RKHS norm of this level's weights) and a tiny ridge.
                     H4 = H.reshape(K, dim, K, dim)
                     for a in range(dim):
@@ -670,17 +697,20 @@ class NonrigidMotion:
             return out_levels, fixed, converged, total, hist
 
         # Where the surfaces already coincide (the zero-motion point-to-plane distance,
-        # averaged over the neighbours, within that between neighbouring samples of the
-        # after-surface itself) the data do not demand any motion: the coarse levels'
-        # tangential motion is penalised there (``still`` ~ 1), so a localised motion (a
-        # smile) does not drag the rest of an unevenly sampled surface sideways, while
-        # moving regions keep their freedom. Surfaces only (a curve has no such term).
+        # averaged over ``still_neighbors`` fit points, within that between neighbouring
+        # samples of the after-surface itself) the data do not demand any motion
+        # (``still`` ~ 1): the still prior holds the whole motion at zero there and the
+        # coarse levels' tangential motion is penalised, so a localised motion (a smile)
+        # does not drag the rest of an unevenly sampled surface along, while moving regions
+        # keep their freedom. The neighbourhood is wide because a surface moving along
+        # itself (the real face pair) has points whose own distance is small. Surfaces only
+        # (a curve has no such term).
         still = np.zeros(pb.shape[0])
-        if cfg.coarse_tangential > 0 and pairs is None and dim == 3:
+        if (cfg.coarse_tangential > 0 or cfg.still_weight > 0) and pairs is None and dim == 3:
             _, q0 = a_tree.query(pb)
             n0, _ = after_frames(q0)
             d0 = np.abs(np.einsum('ni,ni->n', pb - an[q0], n0))
-            _, nb_idx = cKDTree(pb).query(pb, k=min(2 * kk, pb.shape[0]))
+            _, nb_idx = cKDTree(pb).query(pb, k=min(cfg.still_neighbors, pb.shape[0]))
             d0 = d0[nb_idx].mean(axis=1)
             # the same distance between two independent samples of the after-surface
             # itself (noise and curvature over a sample spacing)
@@ -688,7 +718,7 @@ class NonrigidMotion:
             q1 = a_tree.query(an[own], k=2)[1][:, 1]
             n1, _ = after_frames(q1)
             noise = np.abs(np.einsum('ni,ni->n', an[own] - an[q1], n1))
-            tau = max(cfg.still_factor * float(np.median(noise)), 1e-12)
+            tau = max(cfg.still_factor * float(np.mean(noise)), 1e-12)
             still = np.exp(-0.5 * (d0 / tau) ** 2)
         history: List[Dict[str, Any]] = []
         zero_fixed = [np.zeros_like(pb) for _ in range(1 + len(tans))]
@@ -766,7 +796,7 @@ class NonrigidMotion:
             d_zero = _symmetric_plane_distance(pb, fb, zero, a_tree, an, fit_a, after_frames)
             history.append({'zero_motion_check': True, 'distance_fit': d_fit * scale,
                             'distance_zero': d_zero * scale})
-            if not d_fit < d_zero:
+            if not d_fit < (1.0 - cfg.zero_motion_margin) * d_zero:
                 self.zero_motion_ = True
                 self._levels = [(cn, sn, affine, np.zeros_like(theta))
                                 for cn, sn, affine, theta in self._levels]
