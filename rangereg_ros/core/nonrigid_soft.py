@@ -163,7 +163,9 @@ def soft_assignment_field(x: FloatArray, y: FloatArray, centres: FloatArray, bet
     ``keep_sigma`` (the final ones when it never did, or with ``keep_sigma=0``). Below
     about the sample spacing the soft assignment of two independent samplings fits their
     sampling noise, and its mixture shrinks the field along the surface; the caller keeps
-    the final field only where the sets turn out to be the same samples, moved.
+    the final field only where the sets turn out to be the same samples, moved (then ``s``
+    goes on falling by about a quarter an iteration; past the kept field the iterations
+    stop once it falls by less than 10 % an iteration).
     """
     m, dim = x.shape
     n = y.shape[0]
@@ -171,15 +173,22 @@ def soft_assignment_field(x: FloatArray, y: FloatArray, centres: FloatArray, bet
     Gcc = gaussian_basis(centres, centres, beta)
     W = np.zeros((centres.shape[0], dim))
     T = x.copy()
-    s2 = float(np.sum((x[:, None, :] - y[None, :, :]) ** 2)) / (dim * m * n) \
-        if m * n <= 4e6 else float(np.var(x, axis=0).sum() + np.var(y, axis=0).sum()) / dim
+    # initial variance: the mean squared distance over all pairs (CPD), in closed form
+    s2 = float(n * np.sum(x * x) + m * np.sum(y * y)
+               - 2.0 * np.dot(x.sum(axis=0), y.sum(axis=0))) / (dim * m * n)
     yy = np.sum(y * y, axis=1)
     done = 0
     q_prev = np.inf
     kept: Optional[Tuple[FloatArray, float]] = None
     for done in range(1, iterations + 1):
-        d2 = np.maximum(np.sum(T * T, axis=1)[:, None] + yy[None, :] - 2.0 * T @ y.T, 0.0)
-        P = np.exp(-d2 / (2.0 * s2))
+        # P = exp(-|T_m - y_n|^2 / (2 s^2)), built in one (M, N) buffer
+        P = T @ y.T
+        P *= 2.0
+        P -= np.sum(T * T, axis=1)[:, None]
+        P -= yy[None, :]
+        np.minimum(P, 0.0, out=P)
+        P *= 0.5 / s2
+        np.exp(P, out=P)
         c = (2.0 * np.pi * s2) ** (dim / 2.0) * outlier / max(1.0 - outlier, 1e-12) * m / n
         P /= P.sum(axis=0, keepdims=True) + c
         P1 = P.sum(axis=1)
@@ -199,7 +208,9 @@ def soft_assignment_field(x: FloatArray, y: FloatArray, centres: FloatArray, bet
         Pt1 = P.sum(axis=0)
         q = (float(Pt1 @ yy) - 2.0 * float(np.sum(PY * T))
              + float(P1 @ np.sum(T * T, axis=1))) / (Np * dim)
-        s2 = max(q, 1e-10)
+        s2_prev, s2 = s2, max(q, 1e-10)
+        if kept is not None and s2 > 0.81 * s2_prev:
+            break          # past the kept field, s falls by < 10 % an iteration: a plateau
         if kept is None and keep_sigma > 0 and s2 <= keep_sigma ** 2:
             kept = (W, s2)
         if abs(q_prev - q) < tolerance * max(q, 1e-12) or s2 <= 1e-10:
