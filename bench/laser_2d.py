@@ -15,15 +15,23 @@ always``, core/correlative.py); ``--baseline`` adds the rows without it
 parameter for all rows. Both wall-clock and CPU milliseconds per scan are printed: on a shared
 machine the CPU time is the one to compare.
 
+The real-log figures are fragile: a nanometre of noise on every point (``--perturb K``) moves
+the p95 translation agreement with the wheels between 0.057 and 0.117 m on the Intel log and
+between 0.240 and 0.424 m on MIT's (6 runs each), because the first 1e-13 m
+difference between two runs grows, at some scan, into a different decision (a different
+correlative-search peak, an inlier more or less) and a different trajectory from there on.
+Compare the spread of several runs, not one figure.
+
 Simulator (indoor scene, 2-D laser, 0.25 degree beams over 270 degrees, ground truth): final
 and maximum position error and maximum heading error of the same pipeline.
 
-    python bench/laser_2d.py [--limit 3000] [--plots bench/laser_2d] [--baseline]
+    python bench/laser_2d.py [--limit 3000] [--plots bench/laser_2d] [--baseline] [--perturb K]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 import sys
 import time
@@ -58,11 +66,25 @@ def wheel_agreement(poses: np.ndarray, wheel: np.ndarray, stamps: np.ndarray,
             np.degrees(np.abs(np.arctan2(E[:, 1, 0], E[:, 0, 0]))))
 
 
+def perturbed(scans, seed: int, sigma: float = 1e-9):
+    """The scans with every point moved by N(0, sigma^2) per axis [m] (a nanometre)."""
+    rng = np.random.default_rng(seed)
+    for scan in scans:
+        if scan.points is not None and len(scan.points):
+            scan = dataclasses.replace(
+                scan, points=scan.points + rng.normal(0.0, sigma, scan.points.shape))
+        yield scan
+
+
 def real_log(name: str, limit: int, use_wheels: bool, plots: Path = None,
-             overrides: dict = None, label: str = '') -> str:
+             overrides: dict = None, label: str = '', perturb: int = -1) -> str:
     path = DATA / 'radish_2d_laser' / f'{name}.clf.bz2'
     configs = node_configs(LASER_PRESET, overrides or None)
     total, scans = open_input(path, on_skip=lambda m: None)
+    if perturb >= 0:
+        scans = perturbed(scans, perturb)
+        label = f'{label}, ' if label else ''
+        label += f'nm noise {perturb}'
     collect = MapCollector()
     t0, c0 = time.perf_counter(), time.process_time()
     run = run_pipeline(scans, configs, limit=limit, use_odometry=use_wheels,
@@ -136,6 +158,9 @@ def main() -> int:
     ap.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                     help='parameter override for every row (repeatable)')
     ap.add_argument('--no-sim', action='store_true', help='skip the simulator row')
+    ap.add_argument('--perturb', type=int, default=0, metavar='K',
+                    help='also K runs of each row with every point moved by about a nanometre '
+                    '(seeds 1..K): how far the agreement figures move under float-level noise')
     args = ap.parse_args()
     overrides = parse_sets(args.set)
     variants = [('', overrides)]
@@ -149,6 +174,9 @@ def main() -> int:
             for use_wheels in (True, False):
                 print(real_log(name, args.limit, use_wheels, args.plots, ov, label),
                       flush=True)
+                for k in range(1, args.perturb + 1):
+                    print(real_log(name, args.limit, use_wheels, None, ov, label, perturb=k),
+                          flush=True)
     if args.no_sim:
         return 0
     print(simulated(overrides=overrides))

@@ -104,3 +104,23 @@ def test_bad_input_is_refused_with_the_reason():
         g.remove(np.zeros(2, dtype=bool))
     with pytest.raises(ValueError, match='edge'):
         VoxelHashGrid(0.0, 4)
+
+
+def test_a_point_target_answers_gated_queries_from_its_own_grid():
+    rng = np.random.default_rng(11)
+    pts = rng.uniform(-2, 2, (20000, 3)) * [1.0, 1.0, 0.005]    # a slab, 2.8 cm spacing
+    level = TargetLevel(pts)
+    q = rng.uniform(-2.1, 2.1, (3000, 3)) * [1.0, 1.0, 0.02]
+    tree = cKDTree(pts)
+    for gate in (0.05, 0.08, 0.02, 0.15):         # 0.02 and 0.15 leave [edge/2, 2 edge]: rebuilt
+        d, j = level.nearest(q, gate)
+        d_ref, j_ref = tree.query(q, distance_upper_bound=gate)
+        hit = np.isfinite(d_ref)
+        assert 0.1 < hit.mean() < 1.0 and np.array_equal(np.isfinite(d), hit)
+        assert np.allclose(d[hit], d_ref[hit], atol=1e-12) and np.all(j[~hit] == -1)
+        assert level._grid.edge == pytest.approx(gate if gate != 0.08 else 0.05)
+    # a target whose points pile up in one voxel at the gate keeps the k-d tree
+    piled = TargetLevel(np.concatenate([pts, np.zeros((500, 3))]))
+    d, _ = piled.nearest(q, 0.05)
+    assert piled._grid is False
+    assert np.array_equal(np.isfinite(d), np.isfinite(tree.query(q, distance_upper_bound=0.05)[0]))

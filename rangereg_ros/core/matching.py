@@ -19,6 +19,13 @@ from .geometry import (estimate_features, LocalFeatures, plane_covariances, quer
                        regularized_covariances)
 from .registry import check_range, Registry
 from .types import ConfigError, Correspondences, FloatArray, Normals, Points
+from .voxel import voxel_keys
+from .voxel_hash import VoxelHashGrid
+
+#: targets below this many points answer gated queries from the k-d tree
+GRID_MIN_POINTS = 2000
+#: a gated-query grid whose fullest voxel would hold more points than this is not built
+GRID_MAX_PER_VOXEL = 128
 
 
 class TargetLevel:
@@ -42,6 +49,7 @@ class TargetLevel:
         self.organized_shape = organized_shape
         self.viewpoint = viewpoint
         self.index = index
+        self._grid: Any = None          # the gated-query grid (_bounded); False: not worth it
         self._tree: Optional[cKDTree] = None
         self._features: Optional[LocalFeatures] = features
         self._given_normals = normals
@@ -70,9 +78,43 @@ class TargetLevel:
         """
         if self.index is not None and np.isfinite(max_distance):
             return self.index.nearest(queries, max_distance)
+        if np.isfinite(max_distance) and max_distance > 0:
+            grid = self._bounded(max_distance)
+            if grid is not None:
+                return grid.nearest(queries, max_distance)
         bound = max_distance if np.isfinite(max_distance) else np.inf
         return self.tree.query(queries, k=1, distance_upper_bound=bound,
                                workers=query_workers(len(queries)))
+
+    def _bounded(self, radius: float) -> Optional[VoxelHashGrid]:
+        """
+        Return a voxel hash grid over :attr:`points`, edge near ``radius`` (None: not worth it).
+
+        A gated query then visits the query's voxel and, nearest first, only those of its 26
+        neighbours the best distance so far still reaches (exact, on both cores), instead of
+        descending a k-d tree. Rebuilt when the gate leaves [edge / 2, 2 edge]; every point
+        is kept (the per-voxel capacity is the fullest voxel's count), and a target whose
+        fullest voxel holds more than ``GRID_MAX_PER_VOXEL`` points keeps the tree.
+        """
+        n = len(self.points)
+        if n < GRID_MIN_POINTS:
+            return None
+        g = self._grid
+        if g is False:
+            return None
+        if g is not None and 0.5 * g.edge <= radius <= 2.0 * g.edge:
+            return g
+        _, counts = np.unique(voxel_keys(self.points, radius), return_counts=True)
+        per = int(counts.max())
+        if per > GRID_MAX_PER_VOXEL:
+            self._grid = False            # too clustered at this gate: the tree answers
+            return None
+        g = VoxelHashGrid(radius, per, capacity=n)
+        g.insert(self.points)
+        if len(g) != n:                   # cannot happen with per = the fullest voxel
+            raise RuntimeError('TargetLevel: the gated-query grid dropped points')
+        self._grid = g
+        return g
 
     def covariances_at(self, rows: np.ndarray) -> FloatArray:
         """Return the GICP covariances of the given rows (computed for those rows only)."""
