@@ -13,12 +13,13 @@ convention rows each method is compared with the ground truth at its own pose in
 the sweep's middle (``ScanResult.stamp_s``), kiss-icp's the scan's last point.
 
 Usage: python bench/odometry.py [--frames 120] [--presets lidar_odometry,default]
-       [--conventions all|none|ouster,velodyne,...]
+       [--conventions all|none|ouster,velodyne,...] [--convention-draws K]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 import sys
 import time
@@ -71,11 +72,42 @@ def convention_scans(seq, scans, convention: str):
     return out
 
 
-def convention_rows(frames: int, preset: str, conventions):
-    """Print ours and kiss-icp's rows for the swept street in each time convention."""
+def noisy(scans, seed: int, sigma: float = 1e-5):
+    """Copies of the sweeps with every point moved by N(0, sigma^2) per axis [m] (10 um)."""
+    rng = np.random.default_rng(seed)
+    return [dataclasses.replace(s, points=s.points + rng.normal(0.0, sigma, s.points.shape))
+            for s in scans]
+
+
+def convention_rows(frames: int, preset: str, conventions, draws: int = 0):
+    """
+    Print ours and kiss-icp's rows for the swept street in each time convention.
+
+    With ``draws`` > 0 each convention also runs on that many copies of the sweeps with
+    10 um of noise on every point (far below the sensor's), and a summary line gives the
+    mean and range of each convention's drift over the draws: the odometry amplifies
+    float-level differences, so one draw per convention cannot tell an encoding's effect
+    from that noise.
+    """
     seq = make_sequence('street', 'vlp16', frames=frames, sweep=True, seed=0)
     base = list(seq.scans())
     sim = seq.simulator
+    drifts = {}
+    for k in range(draws + 1):
+        for note in _convention_draw(seq, base if k == 0 else noisy(base, k), sim, preset,
+                                     conventions, k, drifts):
+            yield note
+    if draws:
+        means = {c: float(np.mean(v)) for c, v in drifts.items()}
+        for c, v in drifts.items():
+            print(f'# {c:<14} ours drift over {len(v)} draws: mean {means[c]:.3f} %, '
+                  f'{min(v):.3f}-{max(v):.3f} %')
+        spread = max(means.values()) / max(min(means.values()), 1e-12)
+        print(f'# conventions: mean drifts {min(means.values()):.3f}-'
+              f'{max(means.values()):.3f} %, spread {spread:.2f}x')
+
+
+def _convention_draw(seq, base, sim, preset, conventions, draw, drifts):
     for conv in conventions:
         t0 = time.monotonic()
         scans = convention_scans(seq, base, conv)
@@ -87,7 +119,8 @@ def convention_rows(frames: int, preset: str, conventions):
         kst = np.array([last[round(t, 9)] for t in res.kiss_stamps])
         kev = evaluate(Trajectory(np.array(res.kiss_poses), kst),
                        Trajectory(sim.pose_at(kst), kst))
-        name = f'swept:{conv}'
+        name = f'swept:{conv}' + (f'#{draw}' if draw else '')
+        drifts.setdefault(conv, []).append(ev.drift['translation_pct'])
         print(fmt_row(name, preset, ev, res.ms_per_scan, res.kiss_ms_per_scan, len(res.poses)))
         print(fmt_row(name, 'kiss-icp', kev, res.kiss_ms_per_scan, res.kiss_ms_per_scan,
                       len(res.kiss_poses)))
@@ -149,6 +182,9 @@ def main() -> int:
     ap.add_argument('--conventions', default='all',
                     help='time conventions of the swept street rows: all, none or a comma '
                     f'list of {",".join(TIME_CONVENTIONS)}')
+    ap.add_argument('--convention-draws', type=int, default=0, metavar='K',
+                    help='also run each convention on K copies of the sweeps with 10 um of '
+                    'point noise and print the mean drift per convention')
     args = ap.parse_args()
     conventions = [] if args.conventions == 'none' else list(TIME_CONVENTIONS) \
         if args.conventions == 'all' else args.conventions.split(',')
@@ -185,7 +221,8 @@ def main() -> int:
         notes.append(f'{name}: {rows[0][1].drift["note"]} ({time.monotonic() - t0:.0f} s)')
         sys.stdout.flush()
     if conventions:
-        notes += list(convention_rows(args.frames, presets[0], conventions))
+        notes += list(convention_rows(args.frames, presets[0], conventions,
+                                      args.convention_draws))
     if wanted is None or 'outdoor_pair' in wanted:
         d = DATA / 'koide3_gicp_outdoor_pair'
         target = read_cloud(d / '251370668.pcd').points
