@@ -16,7 +16,7 @@
     reference: local_map
     min_range: 0.5
     max_range: 100.0
-    motion_prior: constant_velocity
+    motion_prior: auto
     # deskew with per-point times when the clouds carry them (t, time, timestamp, stamps,
     # offset_time; any type, unit and header-stamp convention; deskew_time_field names
     # another field, deskew_stamp: start|end overrides where the stamp lies)

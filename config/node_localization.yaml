@@ -9,7 +9,7 @@
     initial_pose: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
     min_range: 0.5
     max_range: 100.0
-    motion_prior: constant_velocity
+    motion_prior: auto
     base_frame: base_link
     publish_tf: true
     invert_tf: false

@@ -39,7 +39,7 @@
     reference: local_map
     min_range: 0.05
     max_range: 30.0
-    motion_prior: constant_velocity
+    motion_prior: auto
     motion_prior_retry: 1.5
     local_map:
       voxel_size: 0.1

@@ -12,6 +12,7 @@ from rangereg_ros.cli.main import main
 from rangereg_ros.core.geometry import invert
 from rangereg_ros.core.types import FileFormatError
 from rangereg_ros.eval.trajectory import read_tum
+from rangereg_ros.odometry.motion import scale_motion
 from rangereg_ros.odometry.node_config import node_configs
 from rangereg_ros.odometry.offline import input_kind
 from rangereg_ros.odometry.pipeline import ScanPipeline
@@ -148,6 +149,29 @@ def test_constant_increment_prior_ignores_stamp_jitter():
     # the time-scaled prior extrapolates the 1 ms interval 299 times (clipped at 10)
     step = np.linalg.norm((invert(pipe_cv.pose) @ pipe_cv.predict(100.4))[:2, 3])
     assert step > 5 * np.linalg.norm(pipe_cv.delta[:2, 3])
+
+
+def test_auto_prior_follows_the_stamps_regularity():
+    seq = make_sequence('indoor', 'laser2d', frames=8, seed=2)
+    scans = list(seq.scans())
+
+    def fed(stamps):
+        cfg = node_configs('planar_2d')            # motion_prior: auto, the default
+        pipe = ScanPipeline(cfg.registration, cfg.pipeline)
+        for s, t in zip(scans, stamps):
+            pipe.process(s.points[:, :2], 100.0 + t)
+        return pipe
+
+    # logged stamps that bunch (the Intel log: 37 % of intervals jump by > 3x)
+    bunched = fed([0.0, 0.1, 0.101, 0.4, 0.41, 0.9, 0.902])
+    assert bunched.stamps_jitter
+    np.testing.assert_allclose(bunched.predict(101.3), bunched.pose @ bunched.delta)
+    # a regular stream with one dropped scan keeps the time-scaled prediction (2 intervals)
+    regular = fed([0.0, 0.1, 0.2, 0.3, 0.5, 0.6, 0.7])
+    assert not regular.stamps_jitter
+    np.testing.assert_allclose(regular.predict(100.9),
+                               regular.pose @ scale_motion(regular.delta, 2.0), atol=1e-12)
+    assert not np.allclose(regular.predict(100.9), regular.pose @ regular.delta, atol=1e-6)
 
 
 def test_laser_alone_keeps_track_through_the_intel_logs_crowded_start():

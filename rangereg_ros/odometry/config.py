@@ -18,7 +18,7 @@ from rangereg_ros.core.config import (ParamSpec, plain_value, replace_section, s
                                       section_specs, unflatten)
 
 REFERENCES = ('previous', 'local_map', 'model')
-MOTION_PRIORS = ('constant_velocity', 'constant_increment', 'none')
+MOTION_PRIORS = ('auto', 'constant_velocity', 'constant_increment', 'none')
 DESKEW_MODES = ('auto', 'true', 'false')
 DESKEW_STAMPS = ('auto', 'start', 'end')
 
@@ -195,10 +195,13 @@ class PipelineConfig:
     min_spread: float = field(default=1.0e-3, metadata={
         'doc': 'scans whose second principal spread is below this are rejected as collinear '
                'or identical points [m]', 'range': (0.0, 1000.0)})
-    motion_prior: str = field(default='constant_velocity', metadata={
+    motion_prior: str = field(default='auto', metadata={
         'doc': 'initial guess for each scan: constant_velocity (last motion, scaled by the '
                'stamp interval), constant_increment (last motion once per scan, whatever the '
-               'stamps say: for logs whose stamps jitter) or none (last pose)',
+               'stamps say: for logs whose stamps jitter), none (last pose) or auto '
+               '(constant_increment while at least 2 of the last 50 stamp intervals differ '
+               'from the one before by more than 2.5x, as logged stamps that bunch do; '
+               'constant_velocity otherwise, which also bridges a dropped scan)',
         'choices': MOTION_PRIORS})
     motion_prior_retry: float = field(default=0.0, metadata={
         'doc': 'when a scan fails to register from the prediction, or its inlier RMSE exceeds '

@@ -44,7 +44,7 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 import time
-from typing import Any, Dict, Optional, Tuple
+from typing import Any, Deque, Dict, Optional, Tuple
 import warnings
 
 import numpy as np
@@ -228,6 +228,8 @@ class ScanPipeline:
         self.pose: Optional[Transform] = None
         self.delta = np.eye(4)          # T_last_current of the last motion
         self.delta_dt = 0.0             # seconds the last motion took
+        # of the last 50 stamp intervals, which differed from the one before by > 2.5x
+        self._dt_jumps: Deque[bool] = deque(maxlen=50)
         self.last_stamp: Optional[float] = None
         self.count = 0
         self._last_points: Optional[np.ndarray] = None
@@ -312,13 +314,19 @@ class ScanPipeline:
                              f'< min_spread {cfg.min_spread} m)')
         return pts, t
 
+    @property
+    def stamps_jitter(self) -> bool:
+        """Whether the recent stamp intervals jump (``motion_prior: auto`` then ignores them)."""
+        return sum(self._dt_jumps) >= 2
+
     def predict(self, stamp_s: float) -> Transform:
         """Predict the pose of a scan at ``stamp_s`` from the motion prior."""
         if self.pose is None:
             return self.T_initial.copy()
         if self.config.motion_prior == 'none' or self.delta_dt <= 0.0:
             return self.pose.copy()
-        if self.config.motion_prior == 'constant_increment':
+        if self.config.motion_prior == 'constant_increment' or (
+                self.config.motion_prior == 'auto' and self.stamps_jitter):
             return self.pose @ self.delta
         s = (stamp_s - self.last_stamp) / self.delta_dt
         s = float(np.clip(s, 0.0, 10.0))
@@ -404,6 +412,9 @@ class ScanPipeline:
             self._first_sweep = None
         if not first:
             self.delta = invert(self.pose) @ pose
+            if self.delta_dt > 0.0 and dt > 0.0:
+                r = dt / self.delta_dt
+                self._dt_jumps.append(not 0.4 <= r <= 2.5)
             self.delta_dt = dt
         self.pose = pose
         self.last_stamp = stamp_s
