@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from pathlib import Path
 import warnings
@@ -89,3 +90,18 @@ def errors(T, T_ref):
     """Return (translation error [m], rotation error [deg])."""
     et, er = transform_error(T, T_ref)
     return et, float(np.degrees(er))
+
+
+def with_point_noise(scans, seed: int, sigma: float):
+    """
+    Yield the scans with every point moved by N(0, sigma^2) per axis [m].
+
+    Far below any sensor's noise (a nanometre, 10 um): it shows how far a figure moves under
+    float-level differences, which the odometry amplifies into other decisions.
+    """
+    rng = np.random.default_rng(seed)
+    for scan in scans:
+        if scan.points is not None and len(scan.points):
+            scan = dataclasses.replace(
+                scan, points=scan.points + rng.normal(0.0, sigma, scan.points.shape))
+        yield scan

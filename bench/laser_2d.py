@@ -31,7 +31,6 @@ and maximum position error and maximum heading error of the same pipeline.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from pathlib import Path
 import sys
 import time
@@ -41,7 +40,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common import DATA  # noqa: E402
+from common import DATA, with_point_noise  # noqa: E402
 from rangereg_ros.cli.odometry import plot_map  # noqa: E402
 from rangereg_ros.core.geometry import invert  # noqa: E402
 from rangereg_ros.odometry.config import LASER_PRESET  # noqa: E402
@@ -66,23 +65,13 @@ def wheel_agreement(poses: np.ndarray, wheel: np.ndarray, stamps: np.ndarray,
             np.degrees(np.abs(np.arctan2(E[:, 1, 0], E[:, 0, 0]))))
 
 
-def perturbed(scans, seed: int, sigma: float = 1e-9):
-    """The scans with every point moved by N(0, sigma^2) per axis [m] (a nanometre)."""
-    rng = np.random.default_rng(seed)
-    for scan in scans:
-        if scan.points is not None and len(scan.points):
-            scan = dataclasses.replace(
-                scan, points=scan.points + rng.normal(0.0, sigma, scan.points.shape))
-        yield scan
-
-
 def real_log(name: str, limit: int, use_wheels: bool, plots: Path = None,
              overrides: dict = None, label: str = '', perturb: int = -1) -> str:
     path = DATA / 'radish_2d_laser' / f'{name}.clf.bz2'
     configs = node_configs(LASER_PRESET, overrides or None)
     total, scans = open_input(path, on_skip=lambda m: None)
     if perturb >= 0:
-        scans = perturbed(scans, perturb)
+        scans = with_point_noise(scans, perturb, 1e-9)      # a nanometre
         label = f'{label}, ' if label else ''
         label += f'nm noise {perturb}'
     collect = MapCollector()

@@ -19,7 +19,6 @@ Usage: python bench/odometry.py [--frames 120] [--presets lidar_odometry,default
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from pathlib import Path
 import sys
 import time
@@ -29,7 +28,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from common import DATA  # noqa: E402
+from common import DATA, with_point_noise  # noqa: E402
 from rangereg_ros import messages  # noqa: E402
 from rangereg_ros.bag import cloud_message, typestore  # noqa: E402
 from rangereg_ros.cli.simulate import TIME_CONVENTIONS, time_column  # noqa: E402
@@ -72,13 +71,6 @@ def convention_scans(seq, scans, convention: str):
     return out
 
 
-def noisy(scans, seed: int, sigma: float = 1e-5):
-    """Copies of the sweeps with every point moved by N(0, sigma^2) per axis [m] (10 um)."""
-    rng = np.random.default_rng(seed)
-    return [dataclasses.replace(s, points=s.points + rng.normal(0.0, sigma, s.points.shape))
-            for s in scans]
-
-
 def convention_rows(frames: int, preset: str, conventions, draws: int = 0):
     """
     Print ours and kiss-icp's rows for the swept street in each time convention.
@@ -94,8 +86,8 @@ def convention_rows(frames: int, preset: str, conventions, draws: int = 0):
     sim = seq.simulator
     drifts = {}
     for k in range(draws + 1):
-        for note in _convention_draw(seq, base if k == 0 else noisy(base, k), sim, preset,
-                                     conventions, k, drifts):
+        scans = base if k == 0 else list(with_point_noise(base, k, 1e-5))    # 10 um
+        for note in _convention_draw(seq, scans, sim, preset, conventions, k, drifts):
             yield note
     if draws:
         means = {c: float(np.mean(v)) for c, v in drifts.items()}

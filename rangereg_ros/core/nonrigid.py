@@ -588,6 +588,9 @@ class NonrigidMotion:
                 Gcc = np.exp(-np.sum((cn[:, None, :] - cn[None, :, :]) ** 2, axis=2)
                              * (0.5 / sn ** 2))
                 prev = pb + fixed[0]
+                # tangential targets: see the penalty below (fixed within the level)
+                cancel = still if li >= cfg.tangential_levels else 0.0
+                tan_targets = [-cancel * np.einsum('ni,ni->n', r, fixed[0]) for r in tans]
                 level_converged = False
                 # Point-to-point decays over the levels only for found correspondences: given
                 # pairs carry real tangential information.
@@ -658,9 +661,7 @@ class NonrigidMotion:
                     # of the coarser ones carried there from a moving region; elsewhere on
                     # this level's increment.
                     if np.any(w_tan > 0) and pairs is None:
-                        cancel = still if li >= cfg.tangential_levels else 0.0
-                        for r in tans:
-                            tgt = -cancel * np.einsum('ni,ni->n', r, fixed[0])
+                        for r, tgt in zip(tans, tan_targets):
                             _add_kron(H, rhs, [(Bb, r)], tgt, w_tan * wk)
                     # Still prior: no motion at all where the data demand none.
                     if cfg.still_weight > 0 and pairs is None:
