@@ -25,6 +25,10 @@ from std_msgs.msg import Header
 from tf2_msgs.msg import TFMessage
 
 OUTDOOR = DATA_DIR / 'koide3_gicp_outdoor_pair'
+#: how long a started node may take to subscribe: it loads its numba kernels first, and the
+#: temporary install's cache is cold for whichever test comes first (27 s on a 2-core
+#: machine, more under load)
+STARTUP_S = 180.0
 
 
 @pytest.fixture(scope='module')
@@ -97,7 +101,8 @@ def test_executable_tracks_the_outdoor_pair_across_processes(installed, tmp_path
             return pred()
 
         assert spin_until(lambda: pub.get_subscription_count() > 0
-                          and node.count_publishers('/proc_test/aligner_proc/pose') > 0, 30.0)
+                          and node.count_publishers('/proc_test/aligner_proc/pose') > 0,
+                          STARTUP_S)
         for i, name in enumerate(('251370668.pcd', '251371071.pcd')):
             h = Header(frame_id='velodyne')
             h.stamp = messages.sec_to_stamp(50.0 + 0.1 * i)
@@ -217,7 +222,7 @@ def test_static_extrinsic_gives_odom_to_base_across_processes(installed, tmp_pat
         if when == 'before':
             f.publish_mount()
         assert f.spin_until(lambda: f.points.get_subscription_count() > 0
-                            and f.node.count_publishers('/aligner_tf/pose') > 0, 30.0)
+                            and f.node.count_publishers('/aligner_tf/pose') > 0, STARTUP_S)
         if when == 'after':             # the first scan waits for the extrinsic
             f.scan(0, 30.0, wait=False)
             assert not f.spin_until(lambda: f.poses, 1.0)
@@ -246,7 +251,7 @@ def test_initialpose_localizes_in_a_model_across_processes(installed, tmp_path):
     try:
         f.publish_mount()
         assert f.spin_until(lambda: f.points.get_subscription_count() > 0
-                            and f.node.count_publishers('/aligner_tf/pose') > 0, 30.0)
+                            and f.node.count_publishers('/aligner_tf/pose') > 0, STARTUP_S)
         seed = PoseWithCovarianceStamped()
         seed.header.frame_id = 'map'
         messages.matrix_to_pose(base_world(5) @ pose(0.2, -0.1, 0.0, yaw=0.05),

@@ -114,6 +114,10 @@ class ScanAligner(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._on_parameters_set)
         n = self.configs.node
+        # Load the compiled kernels (from numba's disk cache, which `make` fills) before the
+        # subscription exists, so that a subscriber count > 0 means scans are taken at once;
+        # a cold cache compiles them here, once (about 10-30 s).
+        self.get_logger().info(f'numba kernels ready in {kernels.warm_up():.2f} s')
         # -------------------------------------------------------------- interface
         qos = QoSProfile(
             history=HistoryPolicy.KEEP_LAST, depth=int(n['qos.depth']),
@@ -694,9 +698,6 @@ def main(args: Optional[List[str]] = None) -> int:
         except (ConfigError, ValueError, OSError) as err:
             print(f'scan_aligner: error: {err}', file=sys.stderr)
             return 2
-        # load the compiled kernels now (from numba's disk cache, which `make` fills) rather
-        # than on the first scan; a cold cache compiles them here, once
-        node.get_logger().info(f'numba kernels ready in {kernels.warm_up():.2f} s')
         # The worker's numpy calls release the GIL, and the executor threads wake on every DDS
         # event; with Python's default 5 ms switch interval the worker waited up to 5 ms to
         # get the GIL back after each release, and scans took 0.3-0.9 s in bursts (10-50 of
