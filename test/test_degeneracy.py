@@ -116,7 +116,9 @@ def test_a_tunnel_scan_keeps_the_prior_along_the_tunnel(tunnel):
     # it had when the motion started) and ICP's correction across it
     assert np.abs(along_error(kept)).max() < 0.2
     for r in kept[REST + 2:]:
-        assert r.degeneracy_ratio > 100.0 and len(r.degenerate_directions) == 1
+        # the ratio varies 40-150 from scan to scan here; once it reached the threshold, the
+        # direction takes the whole motion from the prior while it stays above half of it
+        assert r.degeneracy_ratio > 0.5 * TUNNEL and len(r.degenerate_directions) == 1
         x, y, z, share = r.degenerate_directions[0]
         assert x > 0.99 and share == 1.0
         assert r.T_odom_sensor[0, 3] == pytest.approx(r.initial_guess[0, 3], abs=1e-3)

@@ -230,6 +230,9 @@ class ScanPipeline:
         self.delta_dt = 0.0             # seconds the last motion took
         # of the last 50 stamp intervals, which differed from the one before by > 2.5x
         self._dt_jumps: Deque[bool] = deque(maxlen=50)
+        # unit directions (odom frame) of the weak directions that took the whole motion from
+        # the prior at the last scan (the hysteresis of _prior_where_degenerate)
+        self._degenerate_latched = np.zeros((0, 3))
         self.last_stamp: Optional[float] = None
         self.count = 0
         self._last_points: Optional[np.ndarray] = None
@@ -567,8 +570,9 @@ class ScanPipeline:
         complement of the translation information). The increment from the prediction to the
         ICP pose, a twist at the centroid (``se3_log``), then loses the part ``share`` of its
         component along each weak eigen-direction: with ``rho`` = best / its information,
-        ``share`` = 0 up to ``rho = threshold / 2``, 1/2 at ``threshold``, 1 from twice it
-        (log-linear; :class:`~.config.DegeneracyConfig`). Share 1 is Zhang's projection onto
+        ``share`` = 0 up to ``rho = threshold / 2``, log-linear to 1/2 just below
+        ``threshold``, 1 from it on and then while ``rho`` stays above ``threshold / 2``
+        (hysteresis, :class:`~.config.DegeneracyConfig`). Share 1 is Zhang's projection onto
         the well-conditioned directions. Planar results stay planar (their covariance holds
         rz, tx, ty only, and the centroid is taken at z = 0). Not the core's ``Degeneracy``:
         its rotations about the target's origin, scaled by the scan's radius, flag roll and
@@ -605,6 +609,22 @@ class ScanPipeline:
         with np.errstate(divide='ignore'):
             rho = lam[-1] / lam
         share = np.clip(0.5 + np.log(rho / threshold) / np.log(4.0), 0.0, 1.0)
+        # Hysteresis: a direction whose ratio reached the threshold takes the whole motion from
+        # the prior from then on, while its ratio stays above threshold / 2 and it points
+        # within 30 degrees of where it did at the last scan. The ratio of one straight
+        # corridor or tunnel varies 3x from scan to scan with the noise of a few normals
+        # (test_degeneracy: 35-200, 40-150), and every partial share loses that part of the
+        # motion to ICP, which sticks to the map there, and the constant-velocity prior then
+        # carries the loss on.
+        R_odom_target = T_odom_target[:3, :3]
+        dirs_odom = (R_odom_target[:, :len(trans)] @ vec).T if self.planar \
+            else (R_odom_target @ vec).T
+        held = self._degenerate_latched
+        if len(held):
+            near = np.abs(dirs_odom @ held.T).max(axis=1) > np.cos(np.radians(30.0))
+            share[near & (rho > 0.5 * threshold)] = 1.0
+        share[rho >= threshold] = 1.0
+        self._degenerate_latched = dirs_odom[share >= 1.0]
         weak = share > 0.0
         if not weak.any():
             return pose, (), float(rho[0])
