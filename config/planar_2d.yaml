@@ -48,5 +48,6 @@
       max_range: 30.0
     degeneracy:
       threshold: 20.0
+      hold: 1.0
     correlative:
       mode: always

@@ -95,11 +95,12 @@ class DegeneracyConfig:
     marginalised; a translation direction whose information is ``ratio`` times below the
     best-constrained direction's takes its component of the pose increment from the
     prediction (solution remapping, Zhang, Kaess and Singh, ICRA 2016): not at all up to
-    ``ratio = threshold / 2``, log-linearly more towards ``threshold``, and wholly from
-    ``threshold`` on, and then for as long as the direction stays (within 30 degrees) and its
-    ratio stays above ``threshold / 2`` (hysteresis: one corridor's ratio varies 3x from scan
-    to scan with the noise of a few normals, and each partial share lost that part of the
-    motion for good, since the constant-velocity prior carries it on).
+    ``ratio = threshold / 2``, half at ``threshold``, wholly from ``2 threshold`` on
+    (log-linear between, so that a direction that comes and goes does not switch the pose).
+    A direction that took all of it keeps doing so while it stays (within 30 degrees) and its
+    ratio stays at or above ``hold x threshold`` (hysteresis: one corridor's ratio varies 3x
+    from scan to scan with the noise of a few normals, and each partial share lost that part
+    of the motion for good, since the constant-velocity prior carries it on).
 
     Off (0) by default for 3-D: the ratio does not tell a tunnel from a street canyon with
     few features (bench/node_throughput.py's canyon reached 83-150, test_degeneracy's square
@@ -111,12 +112,18 @@ class DegeneracyConfig:
 
     threshold: float = field(default=0.0, metadata={
         'doc': 'information ratio (best / weakest translation direction, rotation marginalised) '
-               'at which the pose takes all of its motion along the weak direction from the '
-               'motion prior, and keeps doing so while the ratio stays above threshold/2 '
-               '(none below threshold/2 before, log-linearly more up to it); 0 disables '
+               'at which the pose takes half of its motion along the weak direction from the '
+               'motion prior; none below threshold/2, all of it from 2 x threshold (and then '
+               'while the ratio stays above hold x threshold); 0 disables '
                '(the 3-D default: a street canyon can score as high as a tunnel; 50 for '
                'tunnels, planar_2d uses 20)',
         'range': (0.0, 1.0e12)})
+    hold: float = field(default=0.5, metadata={
+        'doc': 'a direction that took all of its motion from the prior keeps doing so while '
+               'its ratio stays at or above hold x threshold (0.5: tunnels, whose ratio '
+               'varies 3x; planar_2d uses 1, since held directions cost laser-alone runs on '
+               'real logs); 2 turns the hysteresis off',
+        'range': (0.25, 2.0)})
 
     def __post_init__(self) -> None:
         if 0.0 < self.threshold < 2.0:

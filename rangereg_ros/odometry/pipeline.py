@@ -570,8 +570,8 @@ class ScanPipeline:
         complement of the translation information). The increment from the prediction to the
         ICP pose, a twist at the centroid (``se3_log``), then loses the part ``share`` of its
         component along each weak eigen-direction: with ``rho`` = best / its information,
-        ``share`` = 0 up to ``rho = threshold / 2``, log-linear to 1/2 just below
-        ``threshold``, 1 from it on and then while ``rho`` stays above ``threshold / 2``
+        ``share`` = 0 up to ``rho = threshold / 2``, 1/2 at ``threshold``, 1 from twice it
+        (log-linear), and 1 while a direction that had it keeps ``rho >= hold x threshold``
         (hysteresis, :class:`~.config.DegeneracyConfig`). Share 1 is Zhang's projection onto
         the well-conditioned directions. Planar results stay planar (their covariance holds
         rz, tx, ty only, and the centroid is taken at z = 0). Not the core's ``Degeneracy``:
@@ -609,21 +609,19 @@ class ScanPipeline:
         with np.errstate(divide='ignore'):
             rho = lam[-1] / lam
         share = np.clip(0.5 + np.log(rho / threshold) / np.log(4.0), 0.0, 1.0)
-        # Hysteresis: a direction whose ratio reached the threshold takes the whole motion from
-        # the prior from then on, while its ratio stays above threshold / 2 and it points
-        # within 30 degrees of where it did at the last scan. The ratio of one straight
-        # corridor or tunnel varies 3x from scan to scan with the noise of a few normals
-        # (test_degeneracy: 35-200, 40-150), and every partial share loses that part of the
-        # motion to ICP, which sticks to the map there, and the constant-velocity prior then
-        # carries the loss on.
+        # Hysteresis: a direction that took the whole motion from the prior at the last scan
+        # keeps doing so while its ratio stays at or above hold x threshold and it points
+        # within 30 degrees of where it did. The ratio of one straight corridor or tunnel
+        # varies 3x from scan to scan with the noise of a few normals (test_degeneracy:
+        # 35-200, 40-150), and every partial share loses that part of the motion to ICP,
+        # which sticks to the map there, and the constant-velocity prior then carries it on.
         R_odom_target = T_odom_target[:3, :3]
         dirs_odom = (R_odom_target[:, :len(trans)] @ vec).T if self.planar \
             else (R_odom_target @ vec).T
         held = self._degenerate_latched
         if len(held):
             near = np.abs(dirs_odom @ held.T).max(axis=1) > np.cos(np.radians(30.0))
-            share[near & (rho > 0.5 * threshold)] = 1.0
-        share[rho >= threshold] = 1.0
+            share[near & (rho >= self.config.degeneracy.hold * threshold)] = 1.0
         self._degenerate_latched = dirs_odom[share >= 1.0]
         weak = share > 0.0
         if not weak.any():
