@@ -37,6 +37,7 @@ def perturbed(scan, draw):
 
 
 def main(argv=None) -> int:
+    """Run every scene ``--draws`` times and print one line per scene."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--draws', type=int, default=8, help='runs per scene (the first as is)')
     ap.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
