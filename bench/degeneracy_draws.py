@@ -25,6 +25,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / 'test'))
 sys.path.insert(0, str(REPO))
 
+from rangereg_ros.cli import parse_sets  # noqa: E402
 import test_degeneracy as td  # noqa: E402  (the scenes and the tracking loop of the tests)
 
 
@@ -43,10 +44,7 @@ def main(argv=None) -> int:
     ap.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                     help='pipeline parameter for every run (repeatable)')
     args = ap.parse_args(argv)
-    extra = {}
-    for kv in args.set:
-        key, _, value = kv.partition('=')
-        extra[key] = float(value)
+    extra = parse_sets(args.set)
     scenes = [('2-D corridor, local map', td.corridor_2d, 'planar_2d', None, 16,
                {'reference': 'local_map'}),
               ('2-D corridor, previous scan', td.corridor_2d, 'planar_2d', None, 16,

@@ -65,6 +65,9 @@ from .config import PipelineConfig
 from .local_map import VoxelMap
 from .motion import deskew_points, scale_motion
 
+#: a held degenerate direction stays held while the scan's weak direction is within 30 degrees
+_HOLD_COS = float(np.cos(np.radians(30.0)))
+
 
 @dataclass
 class ScanResult:
@@ -398,7 +401,8 @@ class ScanPipeline:
         pose = guess
         if self.config.reference == 'model' or self.pose is not None:
             result, pose = self._align_checked(pts, source, guess)
-        pose, weak, weak_ratio = self._prior_where_degenerate(guess, result, pose, source)
+        pose, weak, weak_ratio, latched = self._prior_where_degenerate(guess, result, pose,
+                                                                       source)
         if self.planar:
             pose = project_planar(pose)
         if not np.isfinite(pose).all():
@@ -421,6 +425,7 @@ class ScanPipeline:
             self.delta_dt = dt
         self.pose = pose
         self.last_stamp = stamp_s
+        self._degenerate_latched = latched
         if self.config.reference == 'previous':
             self._last_points = pts
             self._target = self._reg.prepare_target(pts)
@@ -557,7 +562,8 @@ class ScanPipeline:
         return match.T
 
     def _prior_where_degenerate(self, prior: Transform, result: Any, pose: Transform,
-                                source: np.ndarray) -> Tuple[Transform, Tuple, float]:
+                                source: np.ndarray
+                                ) -> Tuple[Transform, Tuple, float, np.ndarray]:
         """
         Keep the prediction's translation along the directions the scan does not constrain.
 
@@ -579,15 +585,17 @@ class ScanPipeline:
         pitch in every simulated street scan (condition numbers 100-600, a corridor's too).
 
         Returns the pose, ``((x, y, z, share), ...)`` for the directions with a share (unit
-        vectors in the sensor frame, largest component positive), and the ratio of the best
-        to the worst translation information (0 when not analysed).
+        vectors in the sensor frame, largest component positive), the ratio of the best
+        to the worst translation information (0 when not analysed), and the directions that
+        took all of it (odom frame; the hysteresis state, committed by :meth:`process`).
         """
         threshold = self.config.degeneracy.threshold
+        held = self._degenerate_latched
         if not threshold or result is None:
-            return pose, (), 0.0
+            return pose, (), 0.0, held
         cov = np.asarray(result.covariance, dtype=float)
         if cov.shape != (6, 6) or not np.isfinite(cov).all():
-            return pose, (), 0.0
+            return pose, (), 0.0, held
         T_odom_target = self.pose if self.config.reference == 'previous' else np.eye(4)
         T_ts = invert(T_odom_target) @ pose
         T_tp = invert(T_odom_target) @ prior
@@ -605,7 +613,7 @@ class ScanPipeline:
         lam, vec = np.linalg.eigh(0.5 * (schur + schur.T))
         lam = np.clip(lam, 0.0, None)
         if not lam[-1] > 0.0:
-            return pose, (), 0.0
+            return pose, (), 0.0, held
         with np.errstate(divide='ignore'):
             rho = lam[-1] / lam
         share = np.clip(0.5 + np.log(rho / threshold) / np.log(4.0), 0.0, 1.0)
@@ -618,14 +626,13 @@ class ScanPipeline:
         R_odom_target = T_odom_target[:3, :3]
         dirs_odom = (R_odom_target[:, :len(trans)] @ vec).T if self.planar \
             else (R_odom_target @ vec).T
-        held = self._degenerate_latched
         if len(held):
-            near = np.abs(dirs_odom @ held.T).max(axis=1) > np.cos(np.radians(30.0))
+            near = np.abs(dirs_odom @ held.T).max(axis=1) > _HOLD_COS
             share[near & (rho >= self.config.degeneracy.hold * threshold)] = 1.0
-        self._degenerate_latched = dirs_odom[share >= 1.0]
+        latched = dirs_odom[share >= 1.0]
         weak = share > 0.0
         if not weak.any():
-            return pose, (), float(rho[0])
+            return pose, (), float(rho[0]), latched
         M = np.zeros((6, int(weak.sum())))
         M[trans] = vec[:, weak]
         C = make_transform(np.eye(3), c)
@@ -638,7 +645,7 @@ class ScanPipeline:
             e = e / np.linalg.norm(e)
             e = e if e[np.argmax(np.abs(e))] > 0 else -e
             dirs.append((float(e[0]), float(e[1]), float(e[2]), float(w)))
-        return T_odom_target @ T_ts, tuple(dirs), float(rho[0])
+        return T_odom_target @ T_ts, tuple(dirs), float(rho[0]), latched
 
     # ------------------------------------------------------------------ deskew
     def _warn_once(self, key: str, message: str) -> None:
