@@ -132,3 +132,38 @@ def test_nonrigid_localised_motion_does_not_slide_the_rest():
     # (0.0053 against 0.0055): the bump's own sampling bias remains
     assert e < e_free, (e, e_free)
     assert e < np.linalg.norm(b - gt, axis=1).mean(), e
+
+
+def test_nonrigid_smile_on_the_real_face_beats_no_motion():
+    """A 6 mm smile on the real face scan (bench/nonrigid.py's case): most of the face is still.
+
+    The first still test (zero-motion distance) misses much of the still face; the second
+    (the fitted field does not lower the local distance there) holds it, and the field then
+    beats leaving the surface still (bench, 2000 points: 0.221 mm against 0.230; 0.234
+    without the second test).
+    """
+    face = np.loadtxt(DATA_DIR / 'cpd_nonrigid_probreg' / 'face-x.txt')
+    mouth = np.array([115.0, -47.0])
+    zm = float(np.median(face[np.sum((face[:, :2] - mouth) ** 2, axis=1) < 15.0 ** 2, 2]))
+
+    def smile(p, s=6.0):
+        out = p.copy()
+        for side in (-1.0, 1.0):
+            c = np.array([mouth[0], mouth[1] + side * 25.0, zm])
+            w = np.exp(-np.sum((p - c) ** 2, axis=1) / (2 * 15.0 ** 2))
+            d = np.array([-0.7, 0.5 * side, 0.3])
+            out += s * w[:, None] * d / np.linalg.norm(d)
+        return out
+
+    perm = np.random.default_rng(1).permutation(face.shape[0])
+    b, a = face[perm[:2000]], smile(face[perm[2000:4000]])
+    gt = smile(b)
+    still = np.linalg.norm(gt - b, axis=1) < 0.01
+    est = NonrigidMotion().fit(b, a)
+    once = NonrigidMotion(still_gain=0.0).fit(b, a)
+    assert any(h.get('still_refit') for h in est.history_)
+    assert not any(h.get('still_refit') for h in once.history_)
+    e, e_once = (np.linalg.norm(m.result_.moved - gt, axis=1) for m in (est, once))
+    none = np.linalg.norm(b - gt, axis=1).mean()
+    assert e[still].mean() < 0.75 * e_once[still].mean(), (e[still].mean(), e_once[still].mean())
+    assert e.mean() < e_once.mean() and e.mean() < none, (e.mean(), e_once.mean(), none)

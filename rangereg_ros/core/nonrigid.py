@@ -58,7 +58,12 @@ still regions the finer levels pay for the tangential part of the whole motion r
 than of their increment, so they cancel what the wide coarse kernels carried there from
 the moving region, and a still prior (``still_weight``) pulls the whole motion, along the
 normal too, to zero: a field with hundreds of weights otherwise fits the sampling noise of
-two independent samplings there. At the end the field is kept only if it lowers the
+two independent samplings there. That first still test misses much of a still region next
+to a moving one (its neighbourhood distance is raised by sampling noise, not motion), so a
+second one reads the fitted field itself: where it lowers the neighbourhood distance by
+less than ``still_gain``, it fits noise, and the finest level is fitted again with the
+still prior there too (not within half its RBF width of the moving region, whose border
+it would hold back). At the end the field is kept only if it lowers the
 symmetric point-to-plane distance between the surfaces by more than ``zero_motion_margin``
 below that of no motion (``zero_motion_check``): otherwise the surfaces coincide within
 the sampling spacing and the fitted field explains nothing but sampling noise. None of
@@ -190,6 +195,11 @@ class MotionConfig:
                'is pulled to zero where the surfaces are still (see still_factor), so that '
                'sampling noise and the wide kernels of a nearby moving region do not move '
                'them (0: off)', 'range': (0.0, None)})
+    still_gain: float = field(default=0.03, metadata={
+        'doc': 'the finest level is fitted again with the still prior also where the fitted '
+               'field lowers the neighbourhood-mean point-to-plane distance by less than '
+               'this fraction (fully from twice this gain down to it): the field fits only '
+               'sampling noise there (0: off)', 'range': (0.0, 0.5)})
     zero_motion_margin: float = field(default=0.01, metadata={
         'doc': 'zero_motion_check keeps the field only when it lowers the distance by more '
                'than this fraction: any fit with hundreds of weights lowers it a little by '
@@ -790,17 +800,45 @@ class NonrigidMotion:
                 self._levels, fixed, dil_w, tan_w, prior, self.start_, split, it0=total)
             total += more
             history.extend(hist)
+        # The field is kept only if it lowers the symmetric point-to-plane distance by more
+        # than the margin (``zero_motion_check``); otherwise it explains sampling noise.
         self.zero_motion_ = False
-        if cfg.zero_motion_check and pairs is None:
+        check = cfg.zero_motion_check and pairs is None
+        if check:
             zero = [np.zeros_like(pb)] * (1 + len(tans))
-            d_fit = _symmetric_plane_distance(pb, fb, fixed, a_tree, an, fit_a, after_frames)
             d_zero = _symmetric_plane_distance(pb, fb, zero, a_tree, an, fit_a, after_frames)
+
+        def explains(fixed_now) -> bool:
+            d_fit = _symmetric_plane_distance(pb, fb, fixed_now, a_tree, an, fit_a,
+                                              after_frames)
             history.append({'zero_motion_check': True, 'distance_fit': d_fit * scale,
                             'distance_zero': d_zero * scale})
-            if not d_fit < (1.0 - cfg.zero_motion_margin) * d_zero:
-                self.zero_motion_ = True
-                self._levels = [(cn, sn, affine, np.zeros_like(theta))
-                                for cn, sn, affine, theta in self._levels]
+            return bool(d_fit < (1.0 - cfg.zero_motion_margin) * d_zero)
+
+        self.zero_motion_ = check and not explains(fixed)
+        # Second still test, from the fitted field: where it does not lower the local
+        # distance between the surfaces, it moves them by fitting sampling noise. The
+        # finest level (narrow kernels, so the moving region keeps its motion) is fitted
+        # again with the still prior there too, and checked again.
+        if (not self.zero_motion_ and cfg.still_gain > 0 and cfg.still_weight > 0
+                and still.any() and len(levels) > 0):
+            gained = _still_from_gain(pb, fixed[0], nb_idx, levels[-1][1], cfg.still_gain,
+                                      a_tree, an, after_frames)
+            if np.mean(gained > still + 0.1) > 0.01:
+                still = np.maximum(still, gained)
+                dil_w, tan_w, prior = results[self.start_][2]
+                self._levels = self._levels[:-1]
+                disp, ders = self._field_n(pb, tans)
+                self._levels, fixed, converged, more, hist = fine(
+                    self._levels, [disp] + list(ders), dil_w, tan_w, prior, self.start_,
+                    len(levels) - 1, it0=total)
+                total += more
+                history.append({'still_refit': True, 'points': int(np.sum(gained > 0.5))})
+                history.extend(hist)
+                self.zero_motion_ = check and not explains(fixed)
+        if self.zero_motion_:
+            self._levels = [(cn, sn, affine, np.zeros_like(theta))
+                            for cn, sn, affine, theta in self._levels]
         self.n_iter_ = total
         self.converged_ = converged
         self.history_ = history
@@ -951,6 +989,32 @@ def _soft_target(tree: cKDTree, pts: FloatArray, x: FloatArray, d1: FloatArray,
     w = np.exp(-0.5 * (d ** 2 - d[:, :1] ** 2) / s2) * area[idx]
     w /= w.sum(axis=1, keepdims=True)
     return np.einsum('nk,nki->ni', w, pts[idx])
+
+
+def _still_from_gain(pb: FloatArray, disp: FloatArray, nb_idx: IntArray, sigma: float,
+                     gain: float, a_tree: cKDTree, an: FloatArray,
+                     after_frames: Callable) -> FloatArray:
+    """Stillness (0..1) of each fit point from what the fitted motion ``disp`` gains.
+
+    The gain is the ratio of the neighbourhood-mean forward point-to-plane distance with the
+    motion to that without it: 1 at ratio >= 1 - gain, 0 at ratio <= 1 - 2 gain. Fit points
+    within ``sigma / 2`` (the finest RBF width) of a moving one (stillness < 0.5) are not held
+    still, rising to full stillness at ``sigma``, so that the prior does not pull on the
+    border of the moving region.
+    """
+    def distance(x):
+        _, q = a_tree.query(x)
+        n_q, _ = after_frames(q)
+        return np.abs(np.einsum('ni,ni->n', x - an[q], n_q))
+
+    ratio = (distance(pb + disp)[nb_idx].mean(axis=1)
+             / np.maximum(distance(pb)[nb_idx].mean(axis=1), 1e-12))
+    s = np.clip((ratio - (1.0 - 2.0 * gain)) / gain, 0.0, 1.0)
+    moving = s < 0.5
+    if moving.any():
+        d = cKDTree(pb[moving]).query(pb)[0]
+        s *= np.clip(2.0 * d / sigma - 1.0, 0.0, 1.0)
+    return s
 
 
 def _soft_stage(bn: FloatArray, an: FloatArray, rng: np.random.Generator,
