@@ -135,7 +135,8 @@ def test_nonrigid_localised_motion_does_not_slide_the_rest():
 
 
 def test_nonrigid_smile_on_the_real_face_beats_no_motion():
-    """A 6 mm smile on the real face scan (bench/nonrigid.py's case): most of the face is still.
+    """
+    A 6 mm smile on the real face scan (bench/nonrigid.py's case): most of the face is still.
 
     The first still test (zero-motion distance) misses much of the still face; the second
     (the fitted field does not lower the local distance there) holds it, and the field then

@@ -994,7 +994,8 @@ def _soft_target(tree: cKDTree, pts: FloatArray, x: FloatArray, d1: FloatArray,
 def _still_from_gain(pb: FloatArray, disp: FloatArray, nb_idx: IntArray, sigma: float,
                      gain: float, a_tree: cKDTree, an: FloatArray,
                      after_frames: Callable) -> FloatArray:
-    """Stillness (0..1) of each fit point from what the fitted motion ``disp`` gains.
+    """
+    Stillness (0..1) of each fit point from what the fitted motion ``disp`` gains.
 
     The gain is the ratio of the neighbourhood-mean forward point-to-plane distance with the
     motion to that without it: 1 at ratio >= 1 - gain, 0 at ratio <= 1 - 2 gain. Fit points
