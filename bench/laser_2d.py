@@ -41,6 +41,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from common import DATA, with_point_noise  # noqa: E402
+from rangereg_ros.cli import CliError, parse_sets  # noqa: E402
 from rangereg_ros.cli.odometry import plot_map  # noqa: E402
 from rangereg_ros.core.geometry import invert  # noqa: E402
 from rangereg_ros.odometry.config import LASER_PRESET  # noqa: E402
@@ -98,27 +99,6 @@ def real_log(name: str, limit: int, use_wheels: bool, plots: Path = None,
             f'{np.median(er):.2f} / {np.percentile(er, 95):.2f}')
 
 
-def parse_sets(items) -> dict:
-    """``KEY=VALUE`` strings -> overrides (numbers and true/false as such)."""
-    out = {}
-    for item in items:
-        key, sep, text = item.partition('=')
-        if not sep or not key:
-            raise SystemExit(f'--set expects KEY=VALUE, got {item!r}')
-        low = text.strip().lower()
-        if low in ('true', 'false'):
-            out[key] = low == 'true'
-            continue
-        try:
-            out[key] = int(text)
-        except ValueError:
-            try:
-                out[key] = float(text)
-            except ValueError:
-                out[key] = text
-    return out
-
-
 def simulated(frames: int = 300, overrides: dict = None) -> str:
     seq = make_sequence('indoor', 'laser2d', frames=frames, seed=0)
     _, gt = seq.ground_truth()
@@ -151,7 +131,10 @@ def main() -> int:
                     help='also K runs of each row with every point moved by about a nanometre '
                     '(seeds 1..K): how far the agreement figures move under float-level noise')
     args = ap.parse_args()
-    overrides = parse_sets(args.set)
+    try:
+        overrides = parse_sets(args.set)
+    except CliError as err:
+        raise SystemExit(str(err))
     variants = [('', overrides)]
     if args.baseline:
         variants.append(('no search', {**overrides, 'correlative.mode': 'off'}))

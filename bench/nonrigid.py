@@ -44,6 +44,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from common import DATA as SHARED_DATA  # noqa: E402
+from rangereg_ros.cli import CliError, parse_sets  # noqa: E402
 from rangereg_ros.core.config import load_config  # noqa: E402
 from rangereg_ros.core.icp import register  # noqa: E402
 from rangereg_ros.core.nonrigid import NonrigidMotion  # noqa: E402
@@ -209,9 +210,10 @@ def main(argv=None):
                     help='points per frame of the simulated sequence (case "sequence")')
     args = ap.parse_args(argv)
     use = [m for m in METHODS if m[0] in args.methods.split(',')]
-    for kv in args.set:
-        k, _, v = kv.partition('=')
-        OVERRIDES[k] = v
+    try:
+        OVERRIDES.update(parse_sets(args.set))
+    except CliError as err:
+        raise SystemExit(str(err))
     rows = []
     hdr = (f'{"case":<11} {"deformation":<12} {"gt max":>8} {"method":<10} {"mean err":>9} '
            f'{"max err":>9} {"mean/size":>9} {"max/size":>9} {"time s":>7} {"peak MiB":>8}')
