@@ -162,3 +162,14 @@ def test_init_that_is_not_rigid_is_refused(scans):
     init = np.diag([2.0, 1.0, 1.0, 1.0])
     with pytest.raises(ValueError, match='init_T_target_source` is not a rigid transform'):
         Registration(default_config()).register(source, target, init)
+
+
+def test_icp_loop_stops_on_a_pose_it_has_visited():
+    """Gauss-Newton steps that cycle (period 2-4) stop instead of running to the limit."""
+    from rangereg_ros.core.icp import _revisited
+    T0 = pose(0.1, 0.2, 0.0, yaw=0.3)
+    step = pose(1e-4, yaw=1e-3)
+    T1, T2 = step @ T0, np.linalg.inv(step) @ step @ T0         # back where it was
+    assert _revisited(T2, [T0, T1], 1e-5, 1e-5)
+    assert not _revisited(T2, [T1], 1e-5, 1e-5)              # the previous pose: the step test
+    assert not _revisited(step @ T1, [T0, T1], 1e-5, 1e-5)

@@ -1,10 +1,10 @@
-"""The compiled GICP normal equations against a plain numpy reference (kept here only)."""
+"""The compiled normal equations (GICP, point-to-plane) and covariance rotation against numpy."""
 
 from __future__ import annotations
 
 import numpy as np
-from rangereg_ros.core.geometry import plane_covariances, skew
-from rangereg_ros.core.metrics import _gicp_system
+from rangereg_ros.core.geometry import plane_covariances, rotate_covariances, skew
+from rangereg_ros.core.metrics import _gicp_system, _plane_system
 
 
 def reference_system(p, q, Cs, Ct, w):
@@ -45,3 +45,32 @@ def test_gicp_kernel_with_isotropic_covariances_is_point_to_point():
     eye = np.eye(3)[None]
     H, g, cost = _gicp_system(p, q, z, eye, np.ones(1))
     assert np.allclose(H[3:, 3:], np.eye(3)) and np.isclose(cost, 1.0)
+
+
+def test_point_to_plane_kernel_matches_the_numpy_reference():
+    """Low 2004: e = n.(p - q), J = [p x n, n]; H = sum w J^T J, g = sum w J^T e."""
+    rng = np.random.default_rng(12)
+    k = 700
+    p = rng.normal(0, 10, (k, 3))
+    q = p + rng.normal(0, 0.05, (k, 3))
+    n = rng.normal(size=(k, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    w = rng.uniform(0.1, 1.0, k)
+    e = np.einsum('ij,ij->i', p - q, n)
+    J = np.hstack([np.cross(p, n), n])
+    H_ref, g_ref = (J * w[:, None]).T @ J, (J * w[:, None]).T @ e
+    H, g, cost = _plane_system(p, q, n, w)
+    scale = np.abs(H_ref).max()
+    assert np.allclose(H, H_ref, rtol=1e-9, atol=1e-10 * scale)
+    assert np.array_equal(H, H.T)
+    assert np.allclose(g, g_ref, rtol=1e-9, atol=1e-10 * np.abs(g_ref).max())
+    assert np.isclose(cost, float(np.sum(w * e * e)), rtol=1e-10)
+
+
+def test_rotated_covariance_rows_match_numpy():
+    rng = np.random.default_rng(13)
+    cov = rng.normal(size=(50, 3, 3))
+    rows = rng.integers(0, 50, 80)
+    R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    assert np.allclose(rotate_covariances(R, cov, rows), R @ cov[rows] @ R.T,
+                       rtol=0, atol=1e-14)

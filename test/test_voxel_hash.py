@@ -124,3 +124,21 @@ def test_a_point_target_answers_gated_queries_from_its_own_grid():
     d, _ = piled.nearest(q, 0.05)
     assert piled._grid is False
     assert np.array_equal(np.isfinite(d), np.isfinite(tree.query(q, distance_upper_bound=0.05)[0]))
+
+
+def test_a_point_target_takes_its_normals_neighbourhoods_from_its_grid():
+    """After a gated query the grid answers the k-nearest search of the normals (exact)."""
+    from rangereg_ros.core.geometry import estimate_features
+    rng = np.random.default_rng(12)
+    pts = rng.uniform(-2, 2, (20000, 3)) * [1.0, 1.0, 0.005]
+    pts = np.concatenate([pts, [[0.0, 0.0, 1.0]]])      # isolated: no neighbours in 3 gates
+    level = TargetLevel(pts, k_neighbors=12)
+    level.nearest(pts[:10], 0.05)
+    nb = level._grid_neighbours()
+    _, ref = cKDTree(pts).query(pts, k=12)
+    assert np.array_equal(np.sort(nb, axis=1), np.sort(ref, axis=1))
+    assert level._tree is not None                  # built for the isolated point only
+    f, f_ref = level.features, estimate_features(pts, 12)
+    assert np.allclose(np.abs(np.einsum('ij,ij->i', f.normals, f_ref.normals)), 1.0,
+                       atol=1e-9)
+    assert TargetLevel(pts)._grid_neighbours() is None     # no grid yet: the k-d tree

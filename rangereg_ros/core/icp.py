@@ -21,8 +21,8 @@ from scipy.spatial import cKDTree
 
 from .config import load_config, RegistrationConfig
 from .geometry import (estimate_features, LocalFeatures, orthonormalize, plane_covariances,
-                       project_planar, regularized_covariances, rotate_vectors,
-                       rotation_angle, transform_points)
+                       project_planar, regularized_covariances, rotate_covariances,
+                       rotate_vectors, rotation_angle, transform_points)
 from .matching import TargetLevel
 from .metrics import METRICS
 from .models import PointSet
@@ -51,6 +51,22 @@ class Degeneracy:
         return {'condition_number': self.condition_number,
                 'eigenvalues': self.eigenvalues.tolist(),
                 'weak_directions': self.weak_directions.tolist(), 'degenerate': self.degenerate}
+
+
+# Longest limit cycle the loop detects: with the correspondences switching between a few
+# sets at the solution, Gauss-Newton steps can cycle with a period of 2-4 iterations, each
+# step above the tolerances, until max_iterations (seen on bunny pairs that do not overlap
+# enough: period 4, 2e-5 rad steps, 50 iterations).
+_CYCLE = 4
+
+
+def _revisited(T: Transform, recent: List[Transform], t_tol: float, r_tol: float) -> bool:
+    """Whether ``T`` is within the tolerances of one of the poses of the last iterations."""
+    for P in recent[:-1]:          # the previous pose is the ordinary step test
+        D = np.linalg.solve(P, T)
+        if np.linalg.norm(D[:3, 3]) < t_tol and rotation_angle(D[:3, :3]) < r_tol:
+            return True
+    return False
 
 
 @dataclass(frozen=True)
@@ -262,6 +278,7 @@ class Registration:
             gate = self.gate(res, scale)
             converged = False
             prev_cost = None
+            recent: List[Transform] = []
             for it in range(c.convergence.max_iterations):
                 corr, w = self._pairs(T, pts, nrm, cov, curv, tgt, gate, scale, res)
                 if len(corr) < self.metric.min_pairs:
@@ -289,11 +306,13 @@ class Registration:
                        if prev_cost is not None else np.inf)
                 prev_cost = cost
                 # coarse levels only need to hand over a good start: tolerances x scale
-                if (dt < c.convergence.translation_tol * scale
-                        and dr < c.convergence.rotation_tol * scale) \
-                        or rel < c.convergence.relative_error_tol:
+                t_tol = c.convergence.translation_tol * scale
+                r_tol = c.convergence.rotation_tol * scale
+                if (dt < t_tol and dr < r_tol) or rel < c.convergence.relative_error_tol \
+                        or _revisited(T, recent, t_tol, r_tol):
                     converged = True
                     break
+                recent = (recent + [T])[-_CYCLE:]
             last = (pts, nrm, cov, curv, rows, tgt, gate, scale)
         pts, nrm, cov, curv, rows, tgt, gate, scale = last
         T = orthonormalize(T)
@@ -387,8 +406,7 @@ class Registration:
         if not nz.all():
             corr, w = corr.subset(nz), w[nz]
         if cov is not None:   # covariances only for the surviving pairs (the metric's input)
-            R = T[:3, :3]
-            corr.source_cov = np.matmul(np.matmul(R, cov[corr.source_idx]), R.T)
+            corr.source_cov = rotate_covariances(T[:3, :3], cov, corr.source_idx)
             if tgt.model is not None:
                 corr.target_cov = plane_covariances(corr.target_normals, tgt.covariance_epsilon)
             else:

@@ -23,7 +23,9 @@ def warm_up() -> float:
     voxel_hash.warm_up()
     eye = np.tile(np.eye(3), (2, 1, 1))
     metrics._gicp_system(np.zeros((2, 3)), np.ones((2, 3)), eye, eye, np.ones(2))
+    metrics._plane_system(np.zeros((2, 3)), np.ones((2, 3)), np.ones((2, 3)), np.ones(2))
     geometry.symmetric_eig3(eye)
+    geometry.rotate_covariances(np.eye(3), eye, np.zeros(1, dtype=np.int64))
     pts = np.array([[0.1, 0.2, 0.3], [0.2, 0.2, 0.2], [1.5, 0.0, 0.0]])
     voxel.voxel_keys(pts, 1.0)
     return time.perf_counter() - t0

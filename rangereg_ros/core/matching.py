@@ -122,11 +122,34 @@ class TargetLevel:
             return self._cov[rows]
         return plane_covariances(self.features.normals[rows], self.covariance_epsilon)
 
+    def _grid_neighbours(self) -> Optional[np.ndarray]:
+        """
+        Each point's k nearest rows from the gated-query grid, if one is built (else None).
+
+        The grid's search is exact within its radius: rows with k points within the gate
+        get the k-d tree's answer; the few without are searched within three gates, then
+        by the tree (built only then). Saves the tree's build and most of its query time.
+        """
+        g = self._grid
+        if not isinstance(g, VoxelHashGrid) or self.k_neighbors > len(self):
+            return None
+        k = self.k_neighbors
+        _, idx = g.knn(self.points, k, g.edge)
+        short = np.flatnonzero(idx[:, -1] < 0)
+        if short.size:
+            idx[short] = g.knn(self.points[short], k, 3.0 * g.edge)[1]
+            short = short[idx[short, -1] < 0]
+        if short.size:
+            idx[short] = self.tree.query(self.points[short], k=k)[1]
+        return idx
+
     @property
     def features(self) -> LocalFeatures:
         if self._features is None:
-            self._features = estimate_features(self.points, self.k_neighbors, self.tree,
-                                               self.viewpoint)
+            nb = self._grid_neighbours()
+            self._features = estimate_features(self.points, self.k_neighbors,
+                                               self.tree if nb is None else None,
+                                               self.viewpoint, neighbours=nb)
             if self._given_normals is not None:
                 self._features.normals = self._given_normals
         return self._features

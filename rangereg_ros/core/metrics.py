@@ -108,11 +108,42 @@ class PointToPlaneMetric(Metric):
                                 corr.target_normals))
 
     def system(self, corr, w):
-        p, n = corr.source_points, corr.target_normals
-        e = np.einsum('ij,ij->i', p - corr.target_points, n)
-        J = np.hstack([np.cross(p, n), n])
-        H, g, cost = _weighted_normal_equations(J, e, w)
+        H, g, cost = _plane_system(np.ascontiguousarray(corr.source_points, dtype=np.float64),
+                                   np.ascontiguousarray(corr.target_points, dtype=np.float64),
+                                   np.ascontiguousarray(corr.target_normals, dtype=np.float64),
+                                   np.ascontiguousarray(w, dtype=np.float64))
         return H, g, cost, len(corr)
+
+
+@numba.njit(cache=True)
+def _plane_system(p, q, n, w):
+    """
+    Point-to-plane normal equations in one pass (Low 2004, Eq. 8 with weights).
+
+    ``e = n.(p - q)`` and ``J = [p x n, n]`` (left perturbation, rotation first);
+    returns ``H = sum w J^T J``, ``g = sum w J^T e`` and ``sum w e^2``.
+    """
+    H = np.zeros((6, 6))
+    g = np.zeros(6)
+    J = np.empty(6)
+    cost = 0.0
+    for k in range(p.shape[0]):
+        x, y, z = p[k, 0], p[k, 1], p[k, 2]
+        a, b, c = n[k, 0], n[k, 1], n[k, 2]
+        e = a * (x - q[k, 0]) + b * (y - q[k, 1]) + c * (z - q[k, 2])
+        J[0], J[1], J[2] = y * c - z * b, z * a - x * c, x * b - y * a
+        J[3], J[4], J[5] = a, b, c
+        wk = w[k]
+        for i in range(6):
+            wi = wk * J[i]
+            g[i] += wi * e
+            for j in range(i, 6):
+                H[i, j] += wi * J[j]
+        cost += wk * e * e
+    for i in range(6):
+        for j in range(i):
+            H[i, j] = H[j, i]
+    return H, g, cost
 
 
 @METRICS.register('symmetric')
