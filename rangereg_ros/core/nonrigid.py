@@ -720,9 +720,9 @@ class NonrigidMotion:
         if (cfg.coarse_tangential > 0 or cfg.still_weight > 0) and pairs is None and dim == 3:
             _, q0 = a_tree.query(pb)
             n0, _ = after_frames(q0)
-            d0 = np.abs(np.einsum('ni,ni->n', pb - an[q0], n0))
+            d_point = np.abs(np.einsum('ni,ni->n', pb - an[q0], n0))
             _, nb_idx = cKDTree(pb).query(pb, k=min(cfg.still_neighbors, pb.shape[0]))
-            d0 = d0[nb_idx].mean(axis=1)
+            d0 = d_point[nb_idx].mean(axis=1)
             # the same distance between two independent samples of the after-surface
             # itself (noise and curvature over a sample spacing)
             own = fit_a[:1000]
@@ -822,8 +822,8 @@ class NonrigidMotion:
         # again with the still prior there too, and checked again.
         if (not self.zero_motion_ and cfg.still_gain > 0 and cfg.still_weight > 0
                 and still.any() and len(levels) > 0):
-            gained = _still_from_gain(pb, fixed[0], nb_idx, levels[-1][1], cfg.still_gain,
-                                      a_tree, an, after_frames)
+            gained = _still_from_gain(pb, fixed[0], d0, nb_idx, levels[-1][1],
+                                      cfg.still_gain, a_tree, an, after_frames)
             if np.mean(gained > still + 0.1) > 0.01:
                 still = np.maximum(still, gained)
                 dil_w, tan_w, prior = results[self.start_][2]
@@ -991,25 +991,24 @@ def _soft_target(tree: cKDTree, pts: FloatArray, x: FloatArray, d1: FloatArray,
     return np.einsum('nk,nki->ni', w, pts[idx])
 
 
-def _still_from_gain(pb: FloatArray, disp: FloatArray, nb_idx: IntArray, sigma: float,
-                     gain: float, a_tree: cKDTree, an: FloatArray,
+def _still_from_gain(pb: FloatArray, disp: FloatArray, d_zero: FloatArray, nb_idx: IntArray,
+                     sigma: float, gain: float, a_tree: cKDTree, an: FloatArray,
                      after_frames: Callable) -> FloatArray:
     """
     Stillness (0..1) of each fit point from what the fitted motion ``disp`` gains.
 
     The gain is the ratio of the neighbourhood-mean forward point-to-plane distance with the
-    motion to that without it: 1 at ratio >= 1 - gain, 0 at ratio <= 1 - 2 gain. Fit points
-    within ``sigma / 2`` (the finest RBF width) of a moving one (stillness < 0.5) are not held
-    still, rising to full stillness at ``sigma``, so that the prior does not pull on the
-    border of the moving region.
+    motion to that without it (``d_zero``, the first still test's): stillness 1 at ratio
+    >= 1 - gain, 0 at ratio <= 1 - 2 gain. Fit points within ``sigma / 2`` (the finest RBF
+    width) of a moving one (stillness < 0.5) are not held still, rising to full stillness at
+    ``sigma``, so that the prior does not pull on the border of the moving region.
     """
     def distance(x):
         _, q = a_tree.query(x)
         n_q, _ = after_frames(q)
         return np.abs(np.einsum('ni,ni->n', x - an[q], n_q))
 
-    ratio = (distance(pb + disp)[nb_idx].mean(axis=1)
-             / np.maximum(distance(pb)[nb_idx].mean(axis=1), 1e-12))
+    ratio = distance(pb + disp)[nb_idx].mean(axis=1) / np.maximum(d_zero, 1e-12)
     s = np.clip((ratio - (1.0 - 2.0 * gain)) / gain, 0.0, 1.0)
     moving = s < 0.5
     if moving.any():
