@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import os
 from pathlib import Path
+import sys
 import warnings
 
 import numpy as np
@@ -21,6 +22,27 @@ BUNNY = DATA / 'stanford_bunny_scans'
 CACHE = REPO / 'bench' / '.cache'
 BUNNY_SCANS = ['bun000', 'bun045', 'bun090', 'bun180', 'bun270', 'bun315', 'chin',
                'ear_back', 'top2', 'top3']
+
+
+# glibc malloc settings of steady_allocator(): large blocks from the heap, no trimming
+STEADY_MALLOC = {'MALLOC_MMAP_THRESHOLD_': str(32 << 20), 'MALLOC_TRIM_THRESHOLD_': str(256 << 20)}
+
+
+def steady_allocator() -> None:
+    """
+    Re-run this benchmark (once) with glibc's malloc thresholds fixed, for every method alike.
+
+    glibc serves blocks above its mmap threshold (128 KiB at start, raised as such blocks
+    are freed) with fresh pages, which fault on first touch. A method's time then depends on
+    what ran before it in the process: kiss-icp's per-scan time on the outdoor pair was 7.2
+    ms in a fresh process and 2.9-4.2 ms after the simulated sequences (bench/odometry.py),
+    2.6-3.1 ms with these thresholds fixed (ours: 6.1-7.0 either way). Fixed thresholds
+    make the peers' figures, and the ratios, independent of the order of the runs.
+    """
+    if all(os.environ.get(k) == v for k, v in STEADY_MALLOC.items()):
+        return
+    env = dict(os.environ, **STEADY_MALLOC)
+    os.execve(sys.executable, [sys.executable] + sys.argv, env)
 
 
 def read_points(path: Path) -> np.ndarray:

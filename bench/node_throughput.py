@@ -34,7 +34,9 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / 'bench'))
 
+from common import STEADY_MALLOC, steady_allocator  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from geometry_msgs.msg import PoseStamped  # noqa: E402
 from rangereg_ros import messages  # noqa: E402
@@ -169,6 +171,8 @@ def main() -> int:
     load0 = os.getloadavg()
 
     env = hermetic_env()
+    for k in STEADY_MALLOC:              # the node runs as a user would start it
+        env.pop(k, None)
     env['PYTHONPATH'] = str(REPO) + os.pathsep + env.get('PYTHONPATH', '')
     os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID',
                                            'FASTRTPS_DEFAULT_PROFILES_FILE')})
@@ -185,7 +189,7 @@ def main() -> int:
     rclpy.init(args=[])   # our own argv (--set k:=v) is not ROS arguments
     node = rclpy.create_node('throughput_publisher', start_parameter_services=False)
     pub = node.create_publisher(PointCloud2, '/bench/points', qos_profile_sensor_data)
-    latencies, poses, diag, proc_ms, lat_stamps = [], {}, {}, [], []
+    latencies, poses, diag, proc_ms, lat_stamps, map_ms = [], {}, {}, [], [], []
 
     def on_pose(msg: PoseStamped) -> None:
         stamp = messages.stamp_to_sec(msg.header.stamp)
@@ -200,6 +204,8 @@ def main() -> int:
                 if 'processing_time_ms' in values and values.get('processed') != \
                         diag.get('processed'):
                     proc_ms.append(float(values['processing_time_ms']))
+                    if 'map_update_ms' in values:
+                        map_ms.append(float(values['map_update_ms']))
                 diag.update(values)
 
     node.create_subscription(PoseStamped, '/bench/scan_aligner/pose', on_pose, 50)
@@ -305,10 +311,15 @@ def main() -> int:
             f'{lat[i]:.0f} at {lat_stamps[i] - t_first:.1f}' for i in sorted(worst)))
     if proc_ms:
         pm = np.array(proc_ms)
-        print(f'node processing time per scan (decode + align + map + publish; {len(pm)} '
+        print(f'node processing time per scan (decode + align, to the pose; {len(pm)} '
               f'diagnostics samples): p50 {np.percentile(pm, 50):.1f} ms  p95 '
               f'{np.percentile(pm, 95):.1f} ms  max {pm.max():.1f} ms; map points '
               f'{diag.get("map_points")}')
+    if map_ms:
+        mm = np.array(map_ms)
+        print(f'  then the local map update, after the pose is published: p50 '
+              f'{np.percentile(mm, 50):.1f} ms  p95 {np.percentile(mm, 95):.1f} ms  max '
+              f'{mm.max():.1f} ms')
     if 'end' in cpu:
         busy = (cpu['end'][0] - cpu['start'][0]) / (cpu['end'][1] - cpu['start'][1])
         print(f'publisher process CPU during the run: {100 * busy:.0f} % of a core '
@@ -337,4 +348,5 @@ def main() -> int:
 
 
 if __name__ == '__main__':
+    steady_allocator()          # offline(): kiss-icp in this process, the same malloc for both
     sys.exit(main())

@@ -28,7 +28,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from common import DATA, with_point_noise  # noqa: E402
+from common import DATA, steady_allocator, with_point_noise  # noqa: E402
 from rangereg_ros import messages  # noqa: E402
 from rangereg_ros.bag import cloud_message, typestore  # noqa: E402
 from rangereg_ros.cli.simulate import TIME_CONVENTIONS, time_column  # noqa: E402
@@ -250,4 +250,5 @@ def main() -> int:
 
 
 if __name__ == '__main__':
+    steady_allocator()          # peers run in this process: the same malloc for all
     sys.exit(main())

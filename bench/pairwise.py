@@ -23,7 +23,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common import bunny, bunny_pairs, errors, perturb  # noqa: E402
+from common import bunny, bunny_pairs, errors, perturb, steady_allocator  # noqa: E402,E501
 from rangereg_ros.core.config import load_config  # noqa: E402
 from rangereg_ros.core.icp import Registration  # noqa: E402
 
@@ -147,4 +147,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == '__main__':
+    steady_allocator()          # peers run in this process: the same malloc for all
     sys.exit(main())

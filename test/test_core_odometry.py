@@ -107,6 +107,23 @@ def test_lidar_preset_tracks_a_simulated_sequence(indoor):
             assert np.allclose(rc[:, :3], want)
 
 
+def test_a_deferred_map_update_gives_the_same_poses_and_map(indoor):
+    scans, _ = indoor
+    now, later = lidar_pipeline(), lidar_pipeline()
+    later.defer_map_update = True
+    for i, sc in enumerate(scans[:6]):
+        map_before = now.map.points.copy()
+        a = now.process(sc.points, sc.stamp)
+        b = later.process(sc.points, sc.stamp)
+        assert np.array_equal(a.T_odom_sensor, b.T_odom_sensor)
+        # the scan waits for flush_map (or the next process), which reports its time
+        assert later._pending_map is not None and np.array_equal(later.map.points, map_before)
+        if i % 2:
+            assert later.flush_map() > 0.0 and later.flush_map() == 0.0
+            assert np.array_equal(later.map.points, now.map.points)
+    assert np.array_equal(later.map_points(), now.map_points())     # map_points flushes
+
+
 def test_no_k_d_tree_is_built_over_the_incremental_map(indoor):
     scans, _ = indoor
     pipe = lidar_pipeline()

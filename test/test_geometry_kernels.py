@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from rangereg_ros.core.geometry import estimate_features, symmetric_eig3
+from rangereg_ros.core.geometry import estimate_features, range_filter, symmetric_eig3
 from rangereg_ros.core.voxel import first_per_voxel, voxel_downsample, voxel_keys
 from scipy.spatial import cKDTree
 
@@ -81,3 +81,23 @@ def test_voxel_keys_and_downsampling_match_the_reference(edge):
         d = np.linalg.norm(pts[g] - pts[g].mean(axis=0), axis=1)
         assert np.linalg.norm(pts[r] - pts[g].mean(axis=0)) <= d.min() + 1e-12
     assert not by_key                 # one point in every voxel
+
+
+@pytest.mark.parametrize('dtype', [np.float32, np.float64])
+def test_range_filter_matches_the_numpy_filter(dtype):
+    rng = np.random.default_rng(6)
+    pts = rng.uniform(-30, 30, (5000, 3)).astype(dtype)
+    pts[::97, 1] = np.nan
+    pts[::131, 2] = np.inf
+    times = rng.uniform(0.0, 0.1, 5000)
+    times[::211] = np.nan
+    out, t, bad = range_filter(pts, times, 2.0, 25.0)
+    p64 = pts.astype(np.float64)
+    finite = np.isfinite(p64).all(axis=1) & np.isfinite(times)
+    with np.errstate(invalid='ignore'):
+        r2 = np.einsum('ij,ij->i', p64, p64)
+    keep = finite & (r2 >= 4.0) & (r2 <= 625.0)
+    assert out.dtype == np.float64 and np.array_equal(out, p64[keep])
+    assert np.array_equal(t, times[keep]) and bad == int((~finite).sum())
+    out, t, bad = range_filter(pts, None, 0.0, 1e9)
+    assert t is None and np.array_equal(out, p64[np.isfinite(p64).all(axis=1)])

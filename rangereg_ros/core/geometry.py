@@ -364,3 +364,44 @@ def plane_covariances(normals: Normals, epsilon: float) -> FloatArray:
     """
     n = np.asarray(normals, dtype=np.float64)
     return np.eye(3)[None] - (1.0 - epsilon) * n[:, :, None] * n[:, None, :]
+
+
+@numba.njit(cache=True)
+def _range_filter(points, times, use_times, rmin2, rmax2):
+    n = points.shape[0]
+    out = np.empty((n, 3))
+    tout = np.empty(n if use_times else 0)
+    m = 0
+    nonfinite = 0
+    for r in range(n):
+        x, y, z = np.float64(points[r, 0]), np.float64(points[r, 1]), np.float64(points[r, 2])
+        ok = np.isfinite(x) and np.isfinite(y) and np.isfinite(z)
+        if use_times and not np.isfinite(times[r]):
+            ok = False
+        if not ok:
+            nonfinite += 1
+            continue
+        d2 = x * x + y * y + z * z
+        if d2 < rmin2 or d2 > rmax2:
+            continue
+        out[m, 0], out[m, 1], out[m, 2] = x, y, z
+        if use_times:
+            tout[m] = times[r]
+        m += 1
+    return out[:m], tout[:m], nonfinite
+
+
+def range_filter(points: Points, times: Optional[FloatArray], min_range: float,
+                 max_range: float) -> Tuple[Points, Optional[FloatArray], int]:
+    """
+    Keep the finite points (and finite times) within [min_range, max_range] of the origin.
+
+    One compiled pass over float32 or float64 (N, 3) points, without the masks and copies of
+    a numpy filter; returns (points (M, 3) float64, their times or None, number of rows that
+    were not finite).
+    """
+    use = times is not None
+    t = np.ascontiguousarray(times, dtype=np.float64) if use else np.zeros(1)
+    pts, tk, bad = _range_filter(points, t, use, float(min_range) ** 2,
+                                 float(max_range) ** 2)
+    return pts, (tk if use else None), int(bad)

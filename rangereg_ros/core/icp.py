@@ -29,6 +29,7 @@ from .models import PointSet
 from .rejection import RejectionContext
 from .solvers import PLANAR_IDX, SOLVERS
 from .types import as_points, Correspondences, FloatArray, RegistrationError, Transform
+from .voxel_hash import grid_of, knn_rows
 
 
 @dataclass(frozen=True)
@@ -67,6 +68,24 @@ def _revisited(T: Transform, recent: List[Transform], t_tol: float, r_tol: float
         if np.linalg.norm(D[:3, 3]) < t_tol and rotation_angle(D[:3, :3]) < r_tol:
             return True
     return False
+
+
+def _sample_neighbours(pts: FloatArray, k: int, spacing: float) -> Optional[np.ndarray]:
+    """
+    Each sample's k nearest samples from a voxel hash grid of edge 2 x ``spacing`` (or None).
+
+    A voxel sampler keeps about one point per ``spacing``, so the k = 10-20 neighbours of a
+    surface sample lie within about two spacings: the grid answers most rows from the 27
+    voxels around them, exactly (:func:`~.voxel_hash.knn_rows`), at less than half a k-d
+    tree's build and threaded query on 3,800 street samples (1.9 against 4.3 ms). None (the
+    tree then) when the spacing is unknown, the samples are fewer than k or too clustered.
+    """
+    if not spacing > 0 or len(pts) <= k:
+        return None
+    grid = grid_of(pts, 2.0 * spacing)
+    if grid is None:
+        return None
+    return knn_rows(grid, pts, k)
 
 
 @dataclass(frozen=True)
@@ -376,7 +395,9 @@ class Registration:
             if full is not None:
                 feats = full.take(rows)
             else:
-                feats = estimate_features(pts, f.k_neighbors, cKDTree(pts), vp)
+                nb = _sample_neighbours(pts, f.k_neighbors, self.sampler.spacing(scale, res))
+                feats = estimate_features(pts, f.k_neighbors, None if nb is not None else
+                                          cKDTree(pts), vp, neighbours=nb)
             nrm = feats.normals if source_normals is None else source_normals[rows]
             curv = feats.curvature
             if self.metric.needs_covariances:

@@ -20,7 +20,7 @@ from .geometry import (estimate_features, LocalFeatures, plane_covariances, quer
 from .registry import check_range, Registry
 from .types import ConfigError, Correspondences, FloatArray, Normals, Points
 from .voxel import voxel_keys
-from .voxel_hash import VoxelHashGrid
+from .voxel_hash import knn_rows, VoxelHashGrid
 
 #: targets below this many points answer gated queries from the k-d tree
 GRID_MIN_POINTS = 2000
@@ -126,22 +126,13 @@ class TargetLevel:
         """
         Each point's k nearest rows from the gated-query grid, if one is built (else None).
 
-        The grid's search is exact within its radius: rows with k points within the gate
-        get the k-d tree's answer; the few without are searched within three gates, then
-        by the tree (built only then). Saves the tree's build and most of its query time.
+        Saves the k-d tree's build and most of its query time (:func:`knn_rows`: exact but
+        for the order of distance ties; the tree is built only for rows it cannot answer).
         """
         g = self._grid
         if not isinstance(g, VoxelHashGrid) or self.k_neighbors > len(self):
             return None
-        k = self.k_neighbors
-        _, idx = g.knn(self.points, k, g.edge)
-        short = np.flatnonzero(idx[:, -1] < 0)
-        if short.size:
-            idx[short] = g.knn(self.points[short], k, 3.0 * g.edge)[1]
-            short = short[idx[short, -1] < 0]
-        if short.size:
-            idx[short] = self.tree.query(self.points[short], k=k)[1]
-        return idx
+        return knn_rows(g, self.points, self.k_neighbors, lambda: self.tree)
 
     @property
     def features(self) -> LocalFeatures:

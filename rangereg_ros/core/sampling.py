@@ -56,6 +56,10 @@ class Sampler:
         """Return the voxel edge [m] at which ``points`` occupy about 8000 voxels (0: fewer)."""
         return voxel_size_for_count(points, AUTOMATIC_VOXELS)
 
+    def spacing(self, scale: float = 1.0, resolution: float = 0.0) -> float:
+        """Return the least spacing [m] of the kept points, about; 0 = not known."""
+        return 0.0
+
 
 SAMPLERS: Registry[Sampler] = Registry('sampling')
 
@@ -122,6 +126,9 @@ class VoxelSampler(Sampler):
 
     def fixed_resolution(self):
         return float(self.voxel_size)
+
+    def spacing(self, scale=1.0, resolution=0.0):
+        return (self.voxel_size or resolution) * scale
 
     def automatic_resolution(self, points):
         return voxel_size_for_count(points, self.target_points)

@@ -21,12 +21,14 @@ once (:func:`warm_up`).
 
 from __future__ import annotations
 
-from typing import Tuple
+from typing import Any, Optional, Tuple
 
 import numba
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .types import Points
+from .voxel import voxel_keys
 
 _EMPTY, _USED, _TOMB = 0, 1, 2
 _P1, _P2, _P3 = 73856093, 19349669, 83492791      # Teschner et al. 2003's primes
@@ -499,6 +501,43 @@ class VoxelHashGrid:
         if not np.isfinite(r):
             raise ValueError('a voxel hash grid searches within a finite radius')
         return r
+
+
+def knn_rows(grid: 'VoxelHashGrid', points: Points, k: int, tree: Any = None) -> np.ndarray:
+    """
+    Return the (N, k) rows of each of ``points``' k nearest in ``grid`` (a grid of them).
+
+    The grid's search is exact within its radius (one voxel edge here, so the query's voxel
+    and its 26 neighbours): rows with k points within the edge get a k-d tree's answer (but
+    for the order of exact distance ties); the few without are searched within three edges,
+    then by ``tree`` (a callable returning a k-d tree over ``points``, built only then).
+    """
+    _, idx = grid.knn(points, k, grid.edge)
+    short = np.flatnonzero(idx[:, -1] < 0)
+    if short.size:
+        idx[short] = grid.knn(points[short], k, 3.0 * grid.edge)[1]
+        short = short[idx[short, -1] < 0]
+    if short.size:
+        t = tree() if tree is not None else cKDTree(points)
+        idx[short] = t.query(points[short], k=k)[1]
+    return idx
+
+
+def grid_of(points: Points, edge: float, max_per_voxel: int = 128) -> Optional['VoxelHashGrid']:
+    """
+    Return a grid of edge ``edge`` holding every one of ``points``.
+
+    None if a voxel would hold more than ``max_per_voxel`` points (a k-d tree serves better).
+    """
+    _, counts = np.unique(voxel_keys(points, edge), return_counts=True)
+    per = int(counts.max()) if counts.size else 1
+    if per > max_per_voxel:
+        return None
+    g = VoxelHashGrid(edge, per, capacity=len(points))
+    g.insert(points)
+    if len(g) != len(points):             # cannot happen with per = the fullest voxel
+        raise RuntimeError('grid_of: the grid dropped points')
+    return g
 
 
 class GridView:

@@ -74,7 +74,8 @@ class Diagnosis:
 
 def diagnose(result: Any, thresholds: Thresholds, counters: Optional[Mapping[str, int]] = None,
              last_error: str = '', processing_time_s: float = 0.0, map_points: int = 0,
-             crosscheck_deviation: Optional[float] = None) -> Diagnosis:
+             crosscheck_deviation: Optional[float] = None,
+             map_update_s: Optional[float] = None) -> Diagnosis:
     """
     Judge the latest scan.
 
@@ -83,11 +84,13 @@ def diagnose(result: Any, thresholds: Thresholds, counters: Optional[Mapping[str
     ``degeneracy``; ``timing['register']``), or None when the scan failed (ERROR with
     ``last_error``). A result without a registration is the first scan. ``counters``
     (received, processed, ...) lead the values; ``crosscheck_deviation`` is None when kiss-icp
-    does not run. A result that carries the pipeline's degeneracy analysis
-    (``degeneracy_ratio`` > 0, ``degenerate_directions``) WARNs when a direction took motion
-    from the prior, naming it (:func:`degeneracy_reason`); the core's own ``degenerate``
-    flag, which the rotations about the map origin raise on ordinary street scans, then
-    stays a value. Without that analysis (``degeneracy.threshold: 0``) the core's flag WARNs.
+    does not run; ``map_update_s`` is the time the local map took the scan before, when that
+    happens after the pose is published (the node's deferred map update). A result that
+    carries the pipeline's degeneracy analysis (``degeneracy_ratio`` > 0,
+    ``degenerate_directions``) WARNs when a direction took motion from the prior, naming it
+    (:func:`degeneracy_reason`); the core's own ``degenerate`` flag, which the rotations
+    about the map origin raise on ordinary street scans, then stays a value. Without that
+    analysis (``degeneracy.threshold: 0``) the core's flag WARNs.
     """
     level, reasons = OK, []
     values: Dict[str, Any] = dict(counters or {})
@@ -104,6 +107,8 @@ def diagnose(result: Any, thresholds: Thresholds, counters: Optional[Mapping[str
             'processing_time_ms': 1e3 * processing_time_s,
             'register_time_ms': 1e3 * result.timing['register'],
             'map_points': map_points})
+        if map_update_s is not None:
+            values['map_update_ms'] = 1e3 * map_update_s
         if reg.rmse > thresholds.error_rmse or reg.fitness < thresholds.error_fitness:
             level = ERROR
             reasons.append(f'poor alignment (rmse {reg.rmse:.3f} m, fitness {reg.fitness:.2f})')

@@ -52,6 +52,7 @@ import numpy as np
 from rangereg_ros.core.config import default_config, RegistrationConfig
 from rangereg_ros.core.correlative import correlative_match, LikelihoodGrid, pose2d
 from rangereg_ros.core.geometry import (invert, make_transform, orthonormalize,
+                                        range_filter,
                                         pose_from_xyzrpy, project_planar, se3_exp, se3_log,
                                         skew, transform_points)
 from rangereg_ros.core.icp import Registration
@@ -127,11 +128,16 @@ class ScanPipeline:
     """
 
     def __init__(self, registration: Optional[RegistrationConfig] = None,
-                 config: Optional[PipelineConfig] = None, model: Any = None) -> None:
+                 config: Optional[PipelineConfig] = None, model: Any = None,
+                 defer_map_update: bool = False) -> None:
         self.registration_config = registration if registration is not None \
             else default_config()
         self.config = config if config is not None else PipelineConfig()
         self._model = model
+        # the local map takes a scan at the next process() or flush_map() instead of before
+        # process() returns: the node publishes the pose first (results are the same)
+        self.defer_map_update = bool(defer_map_update)
+        self._pending_map: Optional[Tuple[np.ndarray, np.ndarray, bool, bool]] = None
         self._warned: set = set()
         self._build()
         self.reset()
@@ -163,6 +169,7 @@ class ScanPipeline:
                       or registration.dof != self.registration_config.dof)
         if config.model_path != old.model_path:
             self._model = None
+        self.flush_map()
         map_points = self.map.points
         self.registration_config, self.config = registration, config
         self._build()
@@ -245,6 +252,7 @@ class ScanPipeline:
         self._first_sweep: Optional[Tuple[np.ndarray, ...]] = None   # see _deskew_first_two
         self._recent_rmse: deque = deque(maxlen=20)
         self.retries = 0                # scans registered a second time (motion_prior_retry)
+        self._pending_map = None
         self.map.clear()
 
     def reseed(self, T_ref_sensor: Transform) -> None:
@@ -280,7 +288,9 @@ class ScanPipeline:
 
         Raises ValueError naming the problem when the scan is unusable.
         """
-        pts = np.asarray(points, dtype=np.float64)
+        pts = np.asarray(points)
+        if pts.dtype not in (np.float32, np.float64) or not pts.flags.c_contiguous:
+            pts = np.ascontiguousarray(pts, dtype=np.float64)      # float32 stays float32
         if pts.ndim != 2 or pts.shape[1] not in (2, 3):
             raise ValueError(f'Expected `points` to have shape (N, 3) or (N, 2), got '
                              f'{pts.shape}')
@@ -294,22 +304,14 @@ class ScanPipeline:
         n_in = pts.shape[0]
         if n_in == 0:
             raise ValueError('empty scan (0 points)')
-        finite = np.isfinite(pts).all(axis=1)
-        if t is not None:
-            finite &= np.isfinite(t)
-        with np.errstate(invalid='ignore', over='ignore'):
-            r2 = np.einsum('ij,ij->i', pts, pts)
         cfg = self.config
-        keep = finite & (r2 >= cfg.min_range ** 2) & (r2 <= cfg.max_range ** 2)
-        n = int(keep.sum())
+        pts, t, nonfinite = range_filter(pts, t, cfg.min_range, cfg.max_range)
+        n = pts.shape[0]
         if n < cfg.min_points:
             raise ValueError(
                 f'scan has {n} valid points of {n_in} (need {cfg.min_points}; '
-                f'{n_in - int(finite.sum())} non-finite, range filter '
+                f'{nonfinite} non-finite, range filter '
                 f'[{cfg.min_range}, {cfg.max_range}] m)')
-        if not keep.all():
-            pts = pts[keep]
-            t = t[keep] if t is not None else None
         # principal spreads: collinear or identical points cannot be registered
         sub = pts[:: max(1, n // 5000)]
         ev = np.linalg.eigvalsh(np.cov(sub.T))
@@ -366,6 +368,7 @@ class ScanPipeline:
             The core could not align the scan.
 
         """
+        self.flush_map()                  # the last scan's, if deferred (defer_map_update)
         t0 = time.perf_counter()
         stamp_s = float(stamp_s)
         if not np.isfinite(stamp_s):
@@ -430,8 +433,10 @@ class ScanPipeline:
             self._last_points = pts
             self._target = self._reg.prepare_target(pts)
         elif self.config.reference == 'local_map':
-            self._add_to_map(transform_points(pose, source), pose[:3, 3],
-                             source_rows is not None, constrained=not weak)
+            self._pending_map = (transform_points(pose, source), pose[:3, 3],
+                                 source_rows is not None, not weak)
+            if not self.defer_map_update:
+                self.flush_map()
         t3 = time.perf_counter()
         if result is not None:
             self._recent_rmse.append(float(result.rmse))
@@ -702,8 +707,25 @@ class ScanPipeline:
             return None
         return dec.times
 
+    def flush_map(self) -> float:
+        """
+        Put the last registered scan into the local map if that was deferred; seconds taken.
+
+        With ``defer_map_update`` :meth:`process` leaves the insertion (and the new points'
+        features, the renewed target) to this call or to the next :meth:`process`, so that a
+        caller can publish the pose first; the map, and every later result, are the same.
+        """
+        if self._pending_map is None:
+            return 0.0
+        t0 = time.perf_counter()
+        points_odom, origin, thinned, constrained = self._pending_map
+        self._pending_map = None
+        self._add_to_map(points_odom, origin, thinned, constrained=constrained)
+        return time.perf_counter() - t0
+
     def map_points(self) -> np.ndarray:
         """Return the current reference as (M, 3) points in the odom (or model) frame."""
+        self.flush_map()
         if self.config.reference == 'local_map':
             return self.map.points.copy()
         if self.config.reference == 'previous':

@@ -108,7 +108,10 @@ class ScanAligner(Node):
         values = declare_all(self, self.schema, READ_ONLY)
         self.configs: Configs = self.schema.build(values)   # ConfigError stops start-up
         _check_frames(self.configs)
-        self.pipeline = ScanPipeline(self.configs.registration, self.configs.pipeline)
+        # the pose is published before the local map takes the scan (_handle)
+        self.pipeline = ScanPipeline(self.configs.registration, self.configs.pipeline,
+                                     defer_map_update=True)
+        self._map_update_s: Optional[float] = None
         self._crosscheck: Optional[KissIcpCrosscheck] = None
         self._crosscheck_T = None
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -362,6 +365,8 @@ class ScanAligner(Node):
             if n['crosscheck.kiss_icp']:
                 cc = self._run_crosscheck(res, data.points, data.times)
         self._publish(msg.header, frame, res, base, cc, time.perf_counter() - t_start)
+        with self._lock:                # off the latency path: after the pose is out
+            self._map_update_s = self.pipeline.flush_map()
 
     def _run_crosscheck(self, res, points, times):
         """Run kiss-icp on the raw decoded scan (it filters ranges and deskews itself)."""
@@ -542,7 +547,8 @@ class ScanAligner(Node):
             res, diagnostics.Thresholds.from_params(n), counters=self.stats,
             last_error=self._last_error, processing_time_s=self._last_elapsed,
             map_points=len(self.pipeline.map),
-            crosscheck_deviation=self._crosscheck_dev if n['crosscheck.kiss_icp'] else None)
+            crosscheck_deviation=self._crosscheck_dev if n['crosscheck.kiss_icp'] else None,
+            map_update_s=self._map_update_s)
         now = time.monotonic()
         if not diagnostics.due(d.level, self._diag_level, now - self._diag_last,
                                n['diagnostics.period'], force):
