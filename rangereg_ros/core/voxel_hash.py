@@ -423,7 +423,11 @@ class VoxelHashGrid:
                 setattr(self, name, new)
         size = self._mask + 1
         if 2 * (self._voxels + self._tombs + voxels) > size:
-            while 4 * (self._voxels + voxels) > size:     # load <= 1/4 after a rehash
+            # load <= 3/8 after a rehash, so that a map in its steady state (as many voxels
+            # emptied as filled) is rehashed in place when its tombstones pile up: with 1/4
+            # the street canyon of bench/node_throughput.py doubled its table after 240 s
+            # (+10 MiB) at an unchanged number of voxels
+            while 8 * (self._voxels + voxels) > 3 * size:
                 size *= 2
             old = (self._coords, self._state, self._count, self._slots)
             self._table(size)
