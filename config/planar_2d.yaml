@@ -46,6 +46,10 @@
       points_per_voxel: 4
       max_points: 50000
       max_range: 30.0
+      # register against what was seen over the last 10 m of travel, not against an earlier
+      # pass that carries a loop's drift (bench/laser_2d.py, README: the real logs' p95
+      # agreement with the wheels 0.17-0.21 m instead of 0.23-1.35, laser alone or not)
+      max_travel: 10.0
     degeneracy:
       threshold: 20.0
       hold: 1.0

@@ -85,6 +85,27 @@ def test_map_bounds_evict_the_oldest_beyond_max_points(rng):
     assert vm.grid.num_voxels > 0 and len(vm.grid.points) == len(vm)
 
 
+def test_map_points_older_than_max_travel_are_dropped(rng):
+    """A revisited place is registered against the recent pass, not the first one."""
+    cfg = LocalMapConfig(voxel_size=0.5, points_per_voxel=50, max_range=1000.0,
+                         max_travel=10.0)
+    vm = VoxelMap(cfg)
+    vm.update(corner(rng), np.zeros(3))
+    for _ in range(5):                        # standing still: nothing expires
+        vm.update(corner(rng), np.zeros(3))
+    assert vm.travelled == 0.0 and vm.grid.birth.min() == 0
+    for k in range(1, 300):                   # then a 3 m step each scan
+        vm.update(corner(rng) + [3.0 * k, 0.0, 0.0], np.array([3.0 * k, 0.0, 0.0]))
+        # the scans at rest (batches 0-5) stay until 10 m have been travelled since
+        assert (vm.grid.birth.min() == 0) == (3.0 * k <= 10.0)
+    assert vm.travelled == pytest.approx(3.0 * 299)
+    # what is left was inserted within the last 10 m of travel: the last four scans
+    assert set(np.unique(vm.grid.birth)) == {301, 302, 303, 304}
+    assert vm.points[:, 0].min() >= 3.0 * 296 - 1.0
+    # the per-batch record stays bounded by the batches the map still holds
+    assert vm._travel_at.shape[0] <= 64
+
+
 def test_lidar_preset_tracks_a_simulated_sequence(indoor):
     scans, poses = indoor
     pipe = lidar_pipeline()

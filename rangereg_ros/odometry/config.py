@@ -74,6 +74,12 @@ class LocalMapConfig:
     max_range: float = field(default=100.0, metadata={
         'doc': 'map points farther than this from the current sensor position are dropped [m]',
         'range': (0.1, 10000.0)})
+    max_travel: float = field(default=0.0, metadata={
+        'doc': 'map points inserted more than this length of trajectory ago are dropped [m] '
+               '(0: never): a robot that comes back to a place after a loop registers against '
+               'what it saw lately, not against its first pass there, which carries the drift '
+               'of the whole loop',
+        'range': (0.0, 1.0e6)})
     insert_fraction: float = field(default=0.5, metadata={
         'doc': 'a scan is thinned to one point per (fraction x voxel_size) cell before insertion',
         'range': (0.01, 1.0)})

@@ -23,7 +23,9 @@ class VoxelMap:
 
     Each voxel keeps its first ``points_per_voxel`` points (points already in the map win,
     so the map is not overwritten by every new scan); points farther than ``max_range``
-    from the latest sensor position are dropped, and beyond ``max_points`` the oldest go.
+    from the latest sensor position are dropped, so are points inserted more than
+    ``max_travel`` metres of trajectory ago (the sensor positions' path length, when set),
+    and beyond ``max_points`` the oldest go.
     The points live in a :class:`~rangereg_ros.core.voxel_hash.VoxelHashGrid` (:attr:`grid`),
     updated in place: a scan's insertion and the evictions cost time in proportion to the
     scan, and the grid answers the registration's nearest-neighbour queries exactly within
@@ -64,6 +66,12 @@ class VoxelMap:
 
     def clear(self) -> None:
         self.grid = VoxelHashGrid(self.config.voxel_size, self.config.points_per_voxel)
+        # path length of the sensor positions given to update() [m], and its value at each
+        # insertion batch (the grid's birth)
+        self.travelled = 0.0
+        self._last_origin: Optional[np.ndarray] = None
+        self._travel_at = np.zeros(64)      # travelled at batch _travel_first + i
+        self._travel_first = 0
         self._feat = np.zeros((0, _F_WIDTH))
         self._pending_rows = np.zeros(0, dtype=bool)
 
@@ -78,7 +86,22 @@ class VoxelMap:
         self._insert(p)
         self.compute_pending_features(np.zeros(3) if viewpoint is None else viewpoint)
 
+    def _record_travel(self) -> None:
+        """Note the path length at the insertion batch about to be made (grid.inserts)."""
+        i = self.grid.inserts - self._travel_first
+        if i >= self._travel_at.shape[0]:
+            # forget the batches no point in the map is from any more (bounded memory)
+            keep = int(self.grid.birth.min()) if len(self) else self.grid.inserts
+            keep = max(keep, self._travel_first)
+            old = self._travel_at[keep - self._travel_first:i]
+            self._travel_at = np.zeros(max(64, 2 * old.shape[0] + 1))
+            self._travel_at[:old.shape[0]] = old
+            self._travel_first = keep
+            i = self.grid.inserts - keep
+        self._travel_at[i] = self.travelled
+
     def _insert(self, new: np.ndarray) -> int:
+        self._record_travel()
         n0 = len(self)
         accepted = self.grid.insert(new)
         n = len(self)
@@ -104,11 +127,18 @@ class VoxelMap:
         Returns (points added, points removed).
         """
         cfg = self.config
+        origin = np.asarray(origin, dtype=np.float64)
+        if self._last_origin is not None:
+            self.travelled += float(np.linalg.norm(origin - self._last_origin))
+        self._last_origin = origin.copy()
         new = points_odom if thinned else \
             points_odom[first_per_voxel(points_odom, cfg.insert_fraction * cfg.voxel_size)]
         added = self._insert(new)
         d = self.grid.points - origin
         drop = np.einsum('ij,ij->i', d, d) > cfg.max_range ** 2
+        if cfg.max_travel > 0.0:
+            at = self._travel_at[self.grid.birth - self._travel_first]
+            drop |= at < self.travelled - cfg.max_travel
         excess = len(self) - int(np.count_nonzero(drop)) - cfg.max_points
         if excess > 0:                             # the oldest go first
             k = int(np.count_nonzero(drop)) + excess
