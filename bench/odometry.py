@@ -6,14 +6,20 @@ convention of ``rangereg simulate --time-convention`` (the same points, re-stamp
 encoded as each driver does, decoded by the node's decoder; ours with ``deskew: auto``, kiss-icp
 given the same decoded times, which it normalises to the sweep itself), and the real outdoor
 pair koide3_gicp_outdoor_pair of the shared data (two scans; the reference T_target_source of
-small_gicp replaces drift). Prints per sequence and method: KITTI drift (% and deg/100 m;
-shorter segments when the run is under 100 m, as the evaluator says), ATE (aligned RMSE),
+small_gicp replaces drift), and the real 2-D laser logs of the shared data (``intel_2d``,
+``fr079_2d``, ``mit-csail_2d``: the first ``--laser-scans`` scans, the 2-D pipeline's
+defaults with the log's wheel odometry as the prior and without it; no ground truth, so the
+row gives the agreement with the wheel odometry over 1 s windows, as bench/laser_2d.py does,
+which also has the nanometre draws and the plots). Prints per sequence and method: KITTI
+drift (% and deg/100 m; shorter segments when the run is under 100 m, as the evaluator says),
+ATE (aligned RMSE),
 milliseconds per scan and our time relative to kiss-icp's, measured in this process. On the
 convention rows each method is compared with the ground truth at its own pose instant: ours
 the sweep's middle (``ScanResult.stamp_s``), kiss-icp's the scan's last point.
 
 Usage: python bench/odometry.py [--frames 120] [--presets lidar_odometry,default]
        [--conventions all|none|ouster,velodyne,...] [--convention-draws K]
+       [--sequences street,...,outdoor_pair,intel_2d,fr079_2d,mit-csail_2d] [--laser-scans N]
 """
 
 from __future__ import annotations
@@ -40,6 +46,7 @@ from rangereg_ros.sim.simulate import make_sequence, sweep_stamp_offset  # noqa:
 from rangereg_ros.eval.trajectory import evaluate, Trajectory  # noqa: E402
 
 SEQUENCES = [('street', False), ('street', True), ('indoor', False), ('indoor', True)]
+LASER_LOGS = ('intel', 'fr079', 'mit-csail')
 
 
 def simulated(scene: str, sweep: bool, frames: int):
@@ -170,7 +177,10 @@ def main() -> int:
     ap.add_argument('--frames', type=int, default=130)
     ap.add_argument('--presets', default='lidar_odometry,default')
     ap.add_argument('--sequences', default='all',
-                    help='comma list of street,street_swept,indoor,indoor_swept,outdoor_pair')
+                    help='comma list of street,street_swept,indoor,indoor_swept,outdoor_pair,'
+                    'intel_2d,fr079_2d,mit-csail_2d')
+    ap.add_argument('--laser-scans', type=int, default=3000,
+                    help='scans of each real 2-D log (the *_2d rows; 0: all)')
     ap.add_argument('--conventions', default='all',
                     help='time conventions of the swept street rows: all, none or a comma '
                     f'list of {",".join(TIME_CONVENTIONS)}')
@@ -241,6 +251,20 @@ def main() -> int:
         notes.append('outdoor_pair: error of the second pose vs small_gicp\'s reference '
                      'T_target_source (not survey ground truth; it and fast_gicp\'s differ by '
                      '1.9 cm / 0.23 deg)')
+    laser = [f'{log}_2d' for log in LASER_LOGS if wanted is None or f'{log}_2d' in wanted]
+    if laser:
+        from laser_2d import real_log                       # noqa: E402 (bench/laser_2d.py)
+        print()
+        print('real 2-D laser logs (planar_2d defaults; no ground truth: agreement with the '
+              "log's wheel odometry over 1 s windows)")
+        print('log        prior                    aligned     ms/scan (wall cpu)  vs wheels '
+              'over 1 s: trans median / p95 [m]  rot median / p95 [deg]')
+        for name in laser:
+            for use_wheels in (True, False):
+                print(real_log(name[:-3], args.laser_scans, use_wheels), flush=True)
+        notes.append('*_2d: kiss-icp does not take 2-D scans; the wheel odometry is the '
+                     'reference (it drifts, and fr079\'s logged poses move forward while the '
+                     'robot reverses)')
     print()
     print('ratio = ms/scan / kiss-icp ms/scan (same process, same scans). kiss-icp voxel = '
           'max_range / 100.')
