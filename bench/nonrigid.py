@@ -48,6 +48,7 @@ from rangereg_ros.cli import CliError, parse_sets  # noqa: E402
 from rangereg_ros.core.config import load_config  # noqa: E402
 from rangereg_ros.core.icp import register  # noqa: E402
 from rangereg_ros.core.nonrigid import NonrigidMotion  # noqa: E402
+from rangereg_ros.sim.face import mouth_depth, open_mouth, smile  # noqa: E402
 
 DATA = SHARED_DATA / 'cpd_nonrigid_probreg'
 
@@ -67,42 +68,6 @@ def sheet(rng, n):
 
 
 # Face frame of face-x.txt (mm): +x runs down the face, y across it, -z towards the camera.
-# The mouth centre is where the real face-x -> face-y motion is largest.
-MOUTH = np.array([115.0, -47.0])
-
-
-def _mouth_depth(face):
-    d = np.sum((face[:, :2] - MOUTH) ** 2, axis=1)
-    return float(np.median(face[d < 15.0 ** 2, 2]))
-
-
-def smile(p, s, zm):
-    """Mouth corners (+-25 mm across) move up, out and back by up to ``s`` mm."""
-    out = p.copy()
-    for side in (-1.0, 1.0):
-        c = np.array([MOUTH[0], MOUTH[1] + side * 25.0, zm])
-        w = np.exp(-np.sum((p - c) ** 2, axis=1) / (2 * 15.0 ** 2))
-        d = np.array([-0.7, 0.5 * side, 0.3])
-        out += s * w[:, None] * d / np.linalg.norm(d)
-    return out
-
-
-def open_mouth(p, deg, zm):
-    """The jaw below the mouth rotates about a hinge 30 mm up and 80 mm behind it."""
-    t = np.clip((p[:, 0] - (MOUTH[0] + 3.0)) / 10.0, 0.0, 1.0)
-    w = t * t * (3 - 2 * t)
-    pivot = np.array([MOUTH[0] - 30.0, zm + 80.0])
-    ang = np.radians(deg) * w
-    xz = p[:, [0, 2]] - pivot
-    c, s = np.cos(ang), np.sin(ang)
-    # positive angle moves the chin down (+x) and back (+z)
-    rx = c * xz[:, 0] - s * xz[:, 1]
-    rz = s * xz[:, 0] + c * xz[:, 1]
-    out = p.copy()
-    out[:, 0], out[:, 2] = rx + pivot[0], rz + pivot[1]
-    return out
-
-
 # --------------------------------------------------------------------------- methods
 # Every case uses the defaults, including the isometric dilation prior (paper bends without
 # stretching; skin nearly so). The synthetic bunny deformation stretches: there
@@ -157,7 +122,7 @@ def cases(args):
         a = bend(sheet(rng, n), np.radians(deg))
         yield 'bending', f'{deg} deg', b, a, bend(b, np.radians(deg))
     face = np.loadtxt(DATA / 'face-x.txt')
-    zm = _mouth_depth(face)
+    zm = mouth_depth(face)
     perm = rng.permutation(face.shape[0])
     fb, fa = face[perm[:n]], face[perm[n:2 * n]]
     for s in ([2, 4, 6, 8, 10] if not args.quick else [4, 10]):

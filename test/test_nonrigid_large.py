@@ -8,6 +8,7 @@ import pytest
 
 from rangereg_ros.core.nonrigid import NonrigidMotion
 from rangereg_ros.core.nonrigid_soft import curve_frames, soft_assignment_field
+from rangereg_ros.sim.face import mouth_depth, smile
 
 
 def _sheet(rng, n):
@@ -144,21 +145,10 @@ def test_nonrigid_smile_on_the_real_face_beats_no_motion():
     without the second test).
     """
     face = np.loadtxt(DATA_DIR / 'cpd_nonrigid_probreg' / 'face-x.txt')
-    mouth = np.array([115.0, -47.0])
-    zm = float(np.median(face[np.sum((face[:, :2] - mouth) ** 2, axis=1) < 15.0 ** 2, 2]))
-
-    def smile(p, s=6.0):
-        out = p.copy()
-        for side in (-1.0, 1.0):
-            c = np.array([mouth[0], mouth[1] + side * 25.0, zm])
-            w = np.exp(-np.sum((p - c) ** 2, axis=1) / (2 * 15.0 ** 2))
-            d = np.array([-0.7, 0.5 * side, 0.3])
-            out += s * w[:, None] * d / np.linalg.norm(d)
-        return out
-
+    zm = mouth_depth(face)
     perm = np.random.default_rng(1).permutation(face.shape[0])
-    b, a = face[perm[:2000]], smile(face[perm[2000:4000]])
-    gt = smile(b)
+    b, a = face[perm[:2000]], smile(face[perm[2000:4000]], 6.0, zm)
+    gt = smile(b, 6.0, zm)
     still = np.linalg.norm(gt - b, axis=1) < 0.01
     est = NonrigidMotion().fit(b, a)
     once = NonrigidMotion(still_gain=0.0).fit(b, a)
