@@ -7,10 +7,12 @@ must run where the ROS client library and the message packages are missing: only
 package outside ``rangereg_ros.core``.
 """
 
+import os
 import subprocess
 import sys
 
 from conftest import REPO
+import pytest
 
 # Imports every module of the given packages (recursively) and the given modules, then prints
 # the loaded top-level modules and the loaded rangereg_ros modules, one line each.
@@ -59,3 +61,16 @@ def test_isolation_core_imports_no_other_layer_and_no_bag_library():
     assert 'rangereg_ros.core.models.implicit' in package    # the walk reached subpackages
     bad = sorted(t for t in tops if _is_ros(t) or t == 'rosbags')
     assert bad == [], f'rangereg_ros.core imported ROS or bag modules: {bad}'
+
+
+@pytest.mark.parametrize('given, expected', [(None, 'PASSIVE'), ('ACTIVE', 'ACTIVE')])
+def test_the_package_lets_openmp_threads_sleep_unless_told_otherwise(given, expected):
+    """The package lets numba's OpenMP threads sleep after each kernel (its __init__)."""
+    env = {k: v for k, v in os.environ.items() if k != 'OMP_WAIT_POLICY'}
+    if given is not None:
+        env['OMP_WAIT_POLICY'] = given
+    out = subprocess.run([sys.executable, '-c', 'import os, rangereg_ros; '
+                          'print(os.environ["OMP_WAIT_POLICY"])'], capture_output=True,
+                         text=True, cwd=REPO, env=env, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == expected
