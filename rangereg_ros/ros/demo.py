@@ -29,6 +29,7 @@ from rangereg_ros.bag import bag_topics, read_scans
 from rangereg_ros.cli.evaluate import plot
 from rangereg_ros.cli.simulate import write_sequence
 from rangereg_ros.core.config import config_dirs
+from rangereg_ros.core.kernels import warm_up
 from rangereg_ros.eval.trajectory import evaluate, Trajectory, write_tum
 from rangereg_ros.messages import pose_to_matrix, stamp_to_sec
 from rangereg_ros.odometry.node_config import node_configs
@@ -211,6 +212,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     print(f'      node published {len(node_poses)} poses for {args.frames} scans '
           f'({t_node:.1f} s)')
     print('[3/4] running our pipeline offline and kiss-icp on the same scans')
+    # the compiled kernels load from numba's disk cache on first use (as kiss-icp's library
+    # loads at import): load them first, so that the first scan's time is a scan's
+    print(f'      numba kernels loaded in {warm_up():.2f} s (not timed per scan)')
     configs = node_configs()   # the node's default preset, as the node started above
     scans = (InputScan(s.index, s.stamp_s, s.points, s.times, str(s.index))
              for s in read_scans(bag, '/points' if not seq.sensor.planar else '/scan'))
