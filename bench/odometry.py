@@ -40,6 +40,7 @@ from rangereg_ros.bag import cloud_message, typestore  # noqa: E402
 from rangereg_ros.cli.simulate import TIME_CONVENTIONS, time_column  # noqa: E402
 from rangereg_ros.core.geometry import transform_error  # noqa: E402
 from rangereg_ros.core.io import read_cloud  # noqa: E402
+from rangereg_ros.core.kernels import warm_up  # noqa: E402
 from rangereg_ros.odometry.node_config import node_configs  # noqa: E402
 from rangereg_ros.odometry.offline import InputScan, run_pipeline  # noqa: E402
 from rangereg_ros.sim.simulate import make_sequence, sweep_stamp_offset  # noqa: E402
@@ -194,6 +195,9 @@ def main() -> int:
     if unknown:
         ap.error(f'unknown time convention(s) {", ".join(unknown)}')
     presets = [p for p in args.presets.split(',') if p]
+    # numba's kernels load from the disk cache on first use, as kiss-icp's library does at
+    # import: load them before the first timed scan (0.2-0.4 s, 2-3 ms a scan of the first row)
+    warm_up()
     wanted = None if args.sequences == 'all' else set(args.sequences.split(','))
     head = (f'{"sequence":<18} {"method":<18} {"aligned":>7} {"drift":>11} {"rot. drift":>15} '
             f'{"ATE [m]":>10} {"ms/scan":>8} {"ratio":>6}')
