@@ -101,7 +101,8 @@ class VoxelMap:
         self._travel_at[i] = self.travelled
 
     def _insert(self, new: np.ndarray) -> int:
-        self._record_travel()
+        if self.config.max_travel > 0.0:
+            self._record_travel()
         n0 = len(self)
         accepted = self.grid.insert(new)
         n = len(self)
