@@ -19,8 +19,7 @@ from .geometry import (estimate_features, LocalFeatures, plane_covariances, quer
                        regularized_covariances)
 from .registry import check_range, Registry
 from .types import ConfigError, Correspondences, FloatArray, Normals, Points
-from .voxel import voxel_keys
-from .voxel_hash import knn_rows, VoxelHashGrid
+from .voxel_hash import grid_of, knn_rows, VoxelHashGrid
 
 #: targets below this many points answer gated queries from the k-d tree
 GRID_MIN_POINTS = 2000
@@ -104,16 +103,9 @@ class TargetLevel:
             return None
         if g is not None and 0.5 * g.edge <= radius <= 2.0 * g.edge:
             return g
-        _, counts = np.unique(voxel_keys(self.points, radius), return_counts=True)
-        per = int(counts.max())
-        if per > GRID_MAX_PER_VOXEL:
-            self._grid = False            # too clustered at this gate: the tree answers
-            return None
-        g = VoxelHashGrid(radius, per, capacity=n)
-        g.insert(self.points)
-        if len(g) != n:                   # cannot happen with per = the fullest voxel
-            raise RuntimeError('TargetLevel: the gated-query grid dropped points')
-        self._grid = g
+        g = grid_of(self.points, radius, GRID_MAX_PER_VOXEL)
+        # None: too clustered at this gate, the tree answers
+        self._grid = False if g is None else g
         return g
 
     def covariances_at(self, rows: np.ndarray) -> FloatArray:

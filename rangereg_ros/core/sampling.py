@@ -122,7 +122,7 @@ class VoxelSampler(Sampler):
     hierarchical = True
 
     def __call__(self, points, normals=None, scale=1.0, resolution=0.0):
-        return voxel_downsample(points, (self.voxel_size or resolution) * scale)
+        return voxel_downsample(points, self.spacing(scale, resolution))
 
     def fixed_resolution(self):
         return float(self.voxel_size)
