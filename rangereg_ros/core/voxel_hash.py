@@ -515,15 +515,19 @@ def knn_rows(grid: 'VoxelHashGrid', points: Points, k: int, tree: Any = None) ->
     and its 26 neighbours): rows with k points within the edge get a k-d tree's answer (but
     for the order of exact distance ties); the few without are searched within three edges,
     then by ``tree`` (a callable returning a k-d tree over ``points``, built only then).
+    When most rows are short (sparse ring scans: 88 % of the car pair's samples), they go to
+    the tree at once: the three-edge search visits 343 voxels a row and cost 10.8 ms against
+    the tree's 9.2 on those 7,900 samples.
     """
     _, idx = grid.knn(points, k, grid.edge)
     short = np.flatnonzero(idx[:, -1] < 0)
-    if short.size:
+    if short.size and 2 * short.size <= len(points):
         idx[short] = grid.knn(points[short], k, 3.0 * grid.edge)[1]
         short = short[idx[short, -1] < 0]
     if short.size:
+        from .geometry import query_workers     # geometry imports this module
         t = tree() if tree is not None else cKDTree(points)
-        idx[short] = t.query(points[short], k=k)[1]
+        idx[short] = t.query(points[short], k=k, workers=query_workers(short.size, k))[1]
     return idx
 
 
