@@ -6,7 +6,8 @@ convention of ``rangereg simulate --time-convention`` (the same points, re-stamp
 encoded as each driver does, decoded by the node's decoder; ours with ``deskew: auto``, kiss-icp
 given the same decoded times, which it normalises to the sweep itself), and the real outdoor
 pair koide3_gicp_outdoor_pair of the shared data (two scans; the reference T_target_source of
-small_gicp replaces drift), and the real 2-D laser logs of the shared data (``intel_2d``,
+small_gicp replaces drift), the real car pair libpointmatcher_car_pair (its reference pose
+gT), and the real 2-D laser logs of the shared data (``intel_2d``,
 ``fr079_2d``, ``mit-csail_2d``: the first ``--laser-scans`` scans, the 2-D pipeline's
 defaults with the log's wheel odometry as the prior and without it; no ground truth, so the
 row gives the agreement with the wheel odometry over 1 s windows, as bench/laser_2d.py does,
@@ -19,7 +20,7 @@ the sweep's middle (``ScanResult.stamp_s``), kiss-icp's the scan's last point.
 
 Usage: python bench/odometry.py [--frames 120] [--presets lidar_odometry,default]
        [--conventions all|none|ouster,velodyne,...] [--convention-draws K]
-       [--sequences street,...,outdoor_pair,intel_2d,fr079_2d,mit-csail_2d] [--laser-scans N]
+       [--sequences street,...,outdoor_pair,car_pair,intel_2d,...] [--laser-scans N]
 """
 
 from __future__ import annotations
@@ -137,7 +138,7 @@ def run_one(scans, preset: str, ovr, crosscheck: bool):
 PAIR_REPEATS = 5
 
 
-def pair_spread(scans, preset: str, T_ref, shifts: int = 12) -> str:
+def pair_spread(name: str, scans, preset: str, T_ref, shifts: int = 12) -> str:
     """
     The pair's error over shifted voxel grids: one pair is one draw of the sampling.
 
@@ -155,10 +156,58 @@ def pair_spread(scans, preset: str, T_ref, shifts: int = 12) -> str:
         dt, dr = transform_error(res.poses[-1], S @ T_ref @ np.linalg.inv(S))
         err.append((dt, np.degrees(dr)))
     e = np.array(err)
-    return (f'outdoor_pair: {preset} over {shifts} shifted voxel grids: median '
+    return (f'{name}: {preset} over {shifts} shifted voxel grids: median '
             f'{np.median(e[:, 0]):.3f} m / {np.median(e[:, 1]):.3f} deg, worst '
             f'{e[:, 0].max():.3f} m / {e[:, 1].max():.3f} deg; ms/scan: fastest of '
             f'{PAIR_REPEATS} runs')
+
+
+def _outdoor_pair():
+    d = DATA / 'koide3_gicp_outdoor_pair'
+    return (read_cloud(d / '251370668.pcd').points, read_cloud(d / '251371071.pcd').points,
+            np.loadtxt(d / 'T_target_source.txt'))
+
+
+def _car_pair():
+    """libpointmatcher's car pair: p_400 = gT_401 p_401 (its PROVENANCE.md)."""
+    d = DATA / 'libpointmatcher_car_pair'
+    row = (d / 'carCloudList.csv').read_text().splitlines()[2].split(',')
+    return (np.loadtxt(d / 'car_cloud400.csv', delimiter=',', skiprows=1)[:, :3],
+            np.loadtxt(d / 'car_cloud401.csv'),
+            np.array([float(v) for v in row[1:]]).reshape(4, 4))
+
+
+# the real pairs of the shared data: (loader of target, source, T_target_source; its note)
+REAL_PAIRS = {
+    'outdoor_pair': (_outdoor_pair, "error of the second pose vs small_gicp's reference "
+                     "T_target_source (not survey ground truth; it and fast_gicp's differ by "
+                     '1.9 cm / 0.23 deg)'),
+    'car_pair': (_car_pair, "error vs carCloudList.csv's gT (a reference pose, likely from "
+                 "ICP, not independent ground truth; cloud 400's pose was perturbed by its "
+                 'authors)'),
+}
+
+
+def pair_rows(name: str, target, source, T_ref, presets) -> list:
+    """Print a two-scan real pair's rows (each preset, then kiss-icp); returns its notes."""
+    scans = [InputScan(0, 0.0, target, None, 'target'),
+             InputScan(1, 0.1, source, None, 'source')]
+    kiss, notes = None, []
+    for i, preset in enumerate(presets):
+        # two scans time nothing reliably: the fastest of PAIR_REPEATS runs, each method
+        runs = [run_one(scans, preset, {'max_range': 100.0}, crosscheck=(i == 0))
+                for _ in range(PAIR_REPEATS)]
+        res = runs[0]
+        ms = min(r.ms_per_scan for r in runs)
+        dt, dr = transform_error(res.poses[-1], T_ref)
+        if i == 0:
+            kdt, kdr = transform_error(res.kiss_poses[-1], T_ref)
+            kiss = ((kdt, np.degrees(kdr)), min(r.kiss_ms_per_scan for r in runs))
+        print(fmt_row(name, preset, (dt, np.degrees(dr)), ms, kiss[1], len(res.poses)))
+        if i == 0:
+            notes.append(pair_spread(name, scans, preset, T_ref))
+    print(fmt_row(name, 'kiss-icp', kiss[0], kiss[1], kiss[1], 2))
+    return notes
 
 
 def fmt_row(seq, method, ev_or_pair, ms, kiss_ms, n):
@@ -179,7 +228,7 @@ def main() -> int:
     ap.add_argument('--presets', default='lidar_odometry,default')
     ap.add_argument('--sequences', default='all',
                     help='comma list of street,street_swept,indoor,indoor_swept,outdoor_pair,'
-                    'intel_2d,fr079_2d,mit-csail_2d')
+                    'car_pair,intel_2d,fr079_2d,mit-csail_2d')
     ap.add_argument('--laser-scans', type=int, default=3000,
                     help='scans of each real 2-D log (the *_2d rows; 0: all)')
     ap.add_argument('--conventions', default='all',
@@ -229,32 +278,10 @@ def main() -> int:
     if conventions:
         notes += list(convention_rows(args.frames, presets[0], conventions,
                                       args.convention_draws))
-    if wanted is None or 'outdoor_pair' in wanted:
-        d = DATA / 'koide3_gicp_outdoor_pair'
-        target = read_cloud(d / '251370668.pcd').points
-        source = read_cloud(d / '251371071.pcd').points
-        T_ref = np.loadtxt(d / 'T_target_source.txt')
-        scans = [InputScan(0, 0.0, target, None, 'target'),
-                 InputScan(1, 0.1, source, None, 'source')]
-        kiss = None
-        for i, preset in enumerate(presets):
-            # two scans time nothing reliably: the fastest of PAIR_REPEATS runs, each method
-            runs = [run_one(scans, preset, {'max_range': 100.0}, crosscheck=(i == 0))
-                    for _ in range(PAIR_REPEATS)]
-            res = runs[0]
-            ms = min(r.ms_per_scan for r in runs)
-            dt, dr = transform_error(res.poses[-1], T_ref)
-            if i == 0:
-                kdt, kdr = transform_error(res.kiss_poses[-1], T_ref)
-                kiss = ((kdt, np.degrees(kdr)), min(r.kiss_ms_per_scan for r in runs))
-            print(fmt_row('outdoor_pair', preset, (dt, np.degrees(dr)), ms, kiss[1],
-                          len(res.poses)))
-            if i == 0:
-                notes.append(pair_spread(scans, preset, T_ref))
-        print(fmt_row('outdoor_pair', 'kiss-icp', kiss[0], kiss[1], kiss[1], 2))
-        notes.append('outdoor_pair: error of the second pose vs small_gicp\'s reference '
-                     'T_target_source (not survey ground truth; it and fast_gicp\'s differ by '
-                     '1.9 cm / 0.23 deg)')
+    for name, (load, note) in REAL_PAIRS.items():
+        if wanted is None or name in wanted:
+            target, source, T_ref = load()
+            notes += pair_rows(name, target, source, T_ref, presets) + [f'{name}: {note}']
     laser = [f'{log}_2d' for log in LASER_LOGS if wanted is None or f'{log}_2d' in wanted]
     if laser:
         from laser_2d import real_log                       # noqa: E402 (bench/laser_2d.py)
