@@ -9,6 +9,14 @@ and rotation). The wheels drift (the Intel log's raw odometry turns about 0.15 d
 scan too far), so agreement is a sanity check against gross matcher failures, not an error:
 look at the written top views (``--plots DIR``) to judge the maps.
 
+The error, where a log has them: the Freiburg SLAM benchmark's hand-verified relations
+(Kuemmerle et al. 2009; ``test/data/slam_benchmark``: intel, fr079), mean +- standard deviation
+of the local relations (span <= 10 s) for the laser odometry and for the wheel odometry over the
+same relations. ``--held-out LOG`` adds a log nobody here tuned on: a GMapping-corrected log
+(``*.gfs.log``) is scored against the relations of its consecutive corrected poses (a SLAM
+estimate, so a reference good to a few centimetres, not ground truth); ``--held-out-relations
+FILE`` gives its relations instead.
+
 planar_2d searches every scan with the correlative scan matcher (``correlative.mode:
 always``, core/correlative.py); ``--baseline`` adds the rows without it
 (``correlative.mode=off``), and ``--set KEY=VALUE`` overrides any pipeline or registration
@@ -26,6 +34,7 @@ Simulator (indoor scene, 2-D laser, 0.25 degree beams over 270 degrees, ground t
 and maximum position error and maximum heading error of the same pipeline.
 
     python bench/laser_2d.py [--limit 3000] [--plots bench/laser_2d] [--baseline] [--perturb K]
+        [--held-out mexico.gfs.log [--held-out-relations FILE]]
 """
 
 from __future__ import annotations
@@ -42,8 +51,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from common import DATA, with_point_noise  # noqa: E402
 from rangereg_ros.cli import CliError, parse_sets  # noqa: E402
+from rangereg_ros.carmen import pose2d_to_matrix, read_carmen  # noqa: E402
 from rangereg_ros.cli.odometry import plot_map  # noqa: E402
 from rangereg_ros.core.geometry import invert  # noqa: E402
+from rangereg_ros.eval.relations import (read_relations, relation_errors,  # noqa: E402
+                                         relations_of)
 from rangereg_ros.odometry.config import LASER_PRESET  # noqa: E402
 from rangereg_ros.odometry.node_config import node_configs  # noqa: E402
 from rangereg_ros.odometry.offline import MapCollector, open_input, run_pipeline  # noqa: E402
@@ -51,6 +63,48 @@ from rangereg_ros.odometry.pipeline import ScanPipeline  # noqa: E402
 from rangereg_ros.sim.simulate import make_sequence  # noqa: E402
 
 LOGS = ('intel', 'fr079', 'mit-csail')
+RELATIONS = Path(__file__).resolve().parents[1] / 'test' / 'data' / 'slam_benchmark'
+
+
+def log_path(name: str) -> Path:
+    """A shared log by name, or a path."""
+    return DATA / 'radish_2d_laser' / f'{name}.clf.bz2' if name in LOGS else Path(name)
+
+
+def reference_of(name: str, relations: Path = None):
+    """
+    (relations, wheel trajectory or None, original scan stamps) of a log.
+
+    Relations: the benchmark's file, ``relations``, or a corrected log's consecutive poses;
+    None when the log has none of them.
+    """
+    log = read_carmen(log_path(name))
+    scans = log.scans()
+    stamps = np.array([r.stamp_s for r in scans])
+    poses = pose2d_to_matrix([r.laser_pose for r in scans])
+    if relations is None and name in LOGS and (RELATIONS / f'{name}.relations.xz').is_file():
+        relations = RELATIONS / f'{name}.relations.xz'
+    if relations is not None:
+        rel = read_relations(relations)
+    elif log.corrected:
+        n = len(scans)
+        rel = relations_of(stamps, poses, np.column_stack([np.arange(n - 1), np.arange(1, n)]))
+    else:
+        rel = None
+    return rel, (None if log.corrected else poses), stamps
+
+
+def relation_columns(rel, wheel, stamps, run) -> str:
+    """Laser and wheel relation errors over the same (local) relations."""
+    if rel is None:
+        return ''
+    idx = np.array(run.indices, dtype=int)
+    laser = relation_errors(stamps[idx], np.array(run.poses), rel)
+    text = f'   relations: laser {laser.line()}'
+    if wheel is not None:
+        n = run.total_input
+        text += f', wheels {relation_errors(stamps[:n], wheel[:n], rel).line()}'
+    return text
 
 
 def wheel_agreement(poses: np.ndarray, wheel: np.ndarray, stamps: np.ndarray,
@@ -67,8 +121,9 @@ def wheel_agreement(poses: np.ndarray, wheel: np.ndarray, stamps: np.ndarray,
 
 
 def real_log(name: str, limit: int, use_wheels: bool, plots: Path = None,
-             overrides: dict = None, label: str = '', perturb: int = -1) -> str:
-    path = DATA / 'radish_2d_laser' / f'{name}.clf.bz2'
+             overrides: dict = None, label: str = '', perturb: int = -1,
+             reference=None) -> str:
+    path = log_path(name)
     configs = node_configs(LASER_PRESET, overrides or None)
     total, scans = open_input(path, on_skip=lambda m: None)
     if perturb >= 0:
@@ -82,9 +137,12 @@ def real_log(name: str, limit: int, use_wheels: bool, plots: Path = None,
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     poses, stamps = np.array(run.poses), np.array(run.stamps)
     wheel = np.array(collect.wheel)
-    et, er = wheel_agreement(poses, wheel, stamps)
+    if wheel.shape[0] == poses.shape[0]:
+        et, er = wheel_agreement(poses, wheel, stamps)
+    else:                           # a log without wheel odometry
+        et = er = np.full(1, np.nan)
     tag = ('wheel prior' if use_wheels else 'no wheels') + (f', {label}' if label else '')
-    if plots is not None:
+    if plots is not None and wheel.shape[0] == poses.shape[0]:
         plots.mkdir(parents=True, exist_ok=True)
         wheel_odom = np.einsum('ij,njk->nik', poses[0] @ invert(wheel[0]), wheel)
         suffix = ('wheel' if use_wheels else 'cv') + (f'_{label}'.replace(' ', '_')
@@ -93,10 +151,11 @@ def real_log(name: str, limit: int, use_wheels: bool, plots: Path = None,
                  [('laser odometry', poses), ('wheel odometry', wheel_odom)],
                  f'{name}: {len(poses)} scans, planar_2d, {tag}')
     n = max(1, run.total_input)
-    return (f'{name:10s} {tag:24s} {len(poses):5d}/{run.total_input:<5d} '
+    rel = relation_columns(*reference, run) if reference is not None else ''
+    return (f'{path.name.split(".")[0]:10s} {tag:24s} {len(poses):5d}/{run.total_input:<5d} '
             f'{1000 * wall / n:6.1f} {1000 * cpu / n:6.1f}   '
             f'{np.median(et):.3f} / {np.percentile(et, 95):.3f}   '
-            f'{np.median(er):.2f} / {np.percentile(er, 95):.2f}')
+            f'{np.median(er):.2f} / {np.percentile(er, 95):.2f}{rel}')
 
 
 def simulated(frames: int = 300, overrides: dict = None) -> str:
@@ -127,6 +186,11 @@ def main() -> int:
     ap.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                     help='parameter override for every row (repeatable)')
     ap.add_argument('--no-sim', action='store_true', help='skip the simulator row')
+    ap.add_argument('--held-out', action='append', default=[], metavar='LOG',
+                    help='a further CARMEN log, scored against --held-out-relations or, for a '
+                    'corrected *.gfs.log, its consecutive corrected poses (repeatable)')
+    ap.add_argument('--held-out-relations', default=None, type=Path, metavar='FILE',
+                    help='relations file of the (first) --held-out log')
     ap.add_argument('--perturb', type=int, default=0, metavar='K',
                     help='also K runs of each row with every point moved by about a nanometre '
                     '(seeds 1..K): how far the agreement figures move under float-level noise')
@@ -141,14 +205,19 @@ def main() -> int:
     warnings.simplefilter('ignore')
     print('log        prior                    aligned     ms/scan (wall cpu)  vs wheels over '
           '1 s: trans median / p95 [m]  rot median / p95 [deg]')
-    for name in args.logs.split(','):
+    names = [n for n in args.logs.split(',') if n] + args.held_out
+    for name in names:
+        rel_file = args.held_out_relations if args.held_out and name == args.held_out[0] \
+            else None
+        reference = reference_of(name, rel_file)
+        priors = (True, False) if reference[1] is not None or name in LOGS else (False,)
         for label, ov in variants:
-            for use_wheels in (True, False):
-                print(real_log(name, args.limit, use_wheels, args.plots, ov, label),
-                      flush=True)
+            for use_wheels in priors:
+                print(real_log(name, args.limit, use_wheels, args.plots, ov, label,
+                               reference=reference), flush=True)
                 for k in range(1, args.perturb + 1):
-                    print(real_log(name, args.limit, use_wheels, None, ov, label, perturb=k),
-                          flush=True)
+                    print(real_log(name, args.limit, use_wheels, None, ov, label, perturb=k,
+                                   reference=reference), flush=True)
     if args.no_sim:
         return 0
     print(simulated(overrides=overrides))

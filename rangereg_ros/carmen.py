@@ -1,5 +1,5 @@
 """
-CARMEN log files (``.clf``, ``.log``, optionally ``.bz2`` / ``.gz``): 2-D laser scans and odometry.
+CARMEN log files (``.clf``, ``.log``; ``.bz2`` / ``.gz`` / ``.xz``): 2-D laser scans, odometry.
 
 The CARMEN robot navigation toolkit (Montemerlo, Roy and Thrun, IROS 2003) logs one message
 per line, ``NAME fields... ipc_timestamp ipc_hostname logger_timestamp``; the public 2-D SLAM
@@ -25,6 +25,7 @@ from __future__ import annotations
 import bz2
 from dataclasses import dataclass, field
 import gzip
+import lzma
 from pathlib import Path
 from typing import Dict, Iterator, List, Optional, Sequence, TextIO, Tuple
 
@@ -68,6 +69,19 @@ class CarmenLog:
     odom_poses: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))   # x, y, theta
     params: Dict[str, str] = field(default_factory=dict)
     skipped: int = 0                    # malformed lines
+    counts: Dict[str, int] = field(default_factory=dict)   # lines per message name
+
+    @property
+    def corrected(self) -> bool:
+        """
+        Tell whether the laser poses are a SLAM estimate rather than wheel odometry.
+
+        GMapping's corrected logs (``*.gfs.log``) write each processed scan with its
+        estimated pose and a ``NEFF`` line (the filter's effective sample size). Their ODOM
+        lines are corrected too (each scan's estimate is also written as an ODOM line stamped
+        0), so such a log has no raw wheel odometry.
+        """
+        return self.counts.get('NEFF', 0) > 0
 
     def scans(self, message: Optional[str] = None) -> List[LaserReading]:
         """Return the readings of ``message`` (default: the front laser, see default_laser)."""
@@ -93,7 +107,7 @@ def is_carmen(path) -> bool:
     """Tell whether ``path`` is a file named like a CARMEN log (.clf, .log; .bz2/.gz too)."""
     p = Path(path)
     suffixes = [s.lower() for s in p.suffixes[-2:]]
-    if suffixes and suffixes[-1] in ('.bz2', '.gz'):
+    if suffixes and suffixes[-1] in ('.bz2', '.gz', '.xz'):
         suffixes = suffixes[:-1]
     return p.is_file() and bool(suffixes) and suffixes[-1] in CARMEN_SUFFIXES
 
@@ -103,6 +117,8 @@ def _open(path: Path) -> TextIO:
         return bz2.open(path, 'rt', errors='replace')
     if path.suffix.lower() == '.gz':
         return gzip.open(path, 'rt', errors='replace')
+    if path.suffix.lower() == '.xz':
+        return lzma.open(path, 'rt', errors='replace')
     return open(path, 'rt', errors='replace')
 
 
@@ -146,10 +162,13 @@ def _parse_robotlaser(name: str, f: List[str], stamp: float) -> LaserReading:
                         robot_pose, name)
 
 
-def _messages(fh: TextIO) -> Iterator[Tuple[str, List[str], float]]:
+def _messages(fh: TextIO, counts: Dict[str, int]) -> Iterator[Tuple[str, List[str], float]]:
     for line in fh:
         parts = line.split()
-        if len(parts) < 4 or parts[0].startswith('#'):
+        if not parts or parts[0].startswith('#'):
+            continue
+        counts[parts[0]] = counts.get(parts[0], 0) + 1
+        if len(parts) < 4:          # e.g. GMapping's ``NEFF n_eff`` (no stamps)
             continue
         yield parts[0], parts[1:-3], parts[-3]
 
@@ -170,7 +189,7 @@ def read_carmen(path, messages: Optional[Sequence[str]] = None) -> CarmenLog:
     wanted = set(messages) if messages else None
     try:
         with _open(p) as fh:
-            for name, f, stamp_text in _messages(fh):
+            for name, f, stamp_text in _messages(fh, log.counts):
                 try:
                     if name == 'PARAM' and len(f) >= 1:
                         log.params[f[0]] = ' '.join(f[1:]) if len(f) > 1 else ''

@@ -53,6 +53,23 @@ def test_reader_parses_flaser_robotlaser_odom_and_skips_bad_lines(tmp_path):
         log.scans('RLASER')
 
 
+def test_a_corrected_log_gives_no_wheel_prior(tmp_path):
+    # GMapping's *.gfs.log: laser poses are the SLAM estimate (NEFF lines), not the wheels
+    from rangereg_ros.odometry.offline import carmen_scans
+    path = tmp_path / 'run.gfs.log'
+    path.write_text(LOG.replace('FLASER 5 1.0 2.0 truncated\n', 'NEFF 29.5\n'))
+    log = read_carmen(path)
+    assert log.corrected and log.skipped == 0 and log.counts['NEFF'] == 1
+    warnings = []
+    total, scans = carmen_scans(path, on_skip=warnings.append)
+    assert total == 1 and all(s.odom is None for s in scans)
+    assert any('corrected log' in w and 'not used as a prior' in w for w in warnings)
+    plain = tmp_path / 'run.clf'
+    plain.write_text(LOG)
+    assert not read_carmen(plain).corrected
+    assert next(carmen_scans(plain, on_skip=warnings.append)[1]).odom is not None
+
+
 def test_reader_refuses_a_log_without_lasers(tmp_path):
     path = tmp_path / 'odom_only.log'
     path.write_text('ODOM 0 0 0 0 0 0 1.0 nohost 0\n')

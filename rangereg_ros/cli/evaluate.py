@@ -1,4 +1,10 @@
-"""``rangereg evaluate EST GT``: ATE, RPE and KITTI drift of a trajectory against ground truth."""
+"""
+``rangereg evaluate EST GT``: ATE, RPE and KITTI drift of a trajectory against ground truth.
+
+``rangereg evaluate EST --relations FILE``: the relation error of the Freiburg SLAM benchmark
+(Kuemmerle et al. 2009; :mod:`rangereg_ros.eval.relations`), for logs that have relations
+instead of a ground-truth trajectory.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +13,8 @@ import json
 import math
 from pathlib import Path
 
+from rangereg_ros.cli import CliError
+from rangereg_ros.eval.relations import LOCAL_SPAN_S, read_relations, relation_errors
 from rangereg_ros.eval.trajectory import Evaluation, evaluate, read_trajectory
 
 
@@ -14,9 +22,18 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         'evaluate', help='ATE, RPE and drift of an estimated trajectory vs ground truth',
         description='Compare an estimated trajectory with ground truth (TUM or KITTI files): '
-        'ATE after SE(3) alignment and without, RPE per frame and per metre, KITTI drift.')
+        'ATE after SE(3) alignment and without, RPE per frame and per metre, KITTI drift; '
+        'or with the relations of the Freiburg SLAM benchmark (--relations): the mean and '
+        'standard deviation of the relative-motion error, local relations and all.')
     p.add_argument('est', metavar='EST', help='estimated trajectory (TUM or KITTI)')
-    p.add_argument('gt', metavar='GT', help='ground-truth trajectory (TUM or KITTI)')
+    p.add_argument('gt', metavar='GT', nargs='?', default=None,
+                   help='ground-truth trajectory (TUM or KITTI); optional with --relations')
+    p.add_argument('--relations', metavar='FILE', default=None,
+                   help='a relations file of the SLAM benchmark (t_i t_j x y z roll pitch '
+                   'yaw per line); needs a stamped (TUM) estimate')
+    p.add_argument('--max-span', type=float, default=LOCAL_SPAN_S,
+                   help='relations whose stamps are at most this far apart are "local" [s] '
+                   f'(default {LOCAL_SPAN_S:g})')
     p.add_argument('--format', choices=('tum', 'kitti'), default=None,
                    help='file format of both files (default: by column count)')
     p.add_argument('--max-diff', type=float, default=0.02,
@@ -89,8 +106,36 @@ def _clean(obj):
     return obj
 
 
+def relations_report(est, args) -> dict:
+    """Score ``est`` against ``args.relations``: the local relations, and all of them."""
+    if est.stamps is None:
+        raise CliError(f'{args.est}: relations are found by stamp, and a KITTI file has none; '
+                       'write the trajectory as TUM (--format tum)')
+    rel = read_relations(args.relations)
+    tol = args.max_diff
+    local = relation_errors(est.stamps, est.poses, rel, max_diff=tol, max_span_s=args.max_span)
+    every = relation_errors(est.stamps, est.poses, rel, max_diff=tol, max_span_s=None)
+    return {'relations': args.relations, 'local': local, 'all': every}
+
+
 def run(args) -> int:
     est = read_trajectory(args.est, args.format)
+    if args.gt is None and args.relations is None:
+        raise CliError('give a ground-truth trajectory GT, or --relations FILE')
+    rel = relations_report(est, args) if args.relations else None
+    if rel is not None:
+        if args.json and args.gt is None:
+            print(json.dumps(_clean({'local': rel['local'].summary(),
+                                     'all': rel['all'].summary()})))
+            return 0
+        loc = rel['local']
+        print(f'{Path(args.est).name} against {Path(args.relations).name}: '
+              f'{int(loc.found.sum())} of {loc.found.size} relations have both scans '
+              f'(stamps within {args.max_diff:g} s)')
+        print(f'  local (span <= {args.max_span:g} s)  {loc.line()}')
+        print(f'  all relations       {rel["all"].line()}')
+        if args.gt is None:
+            return 0
     gt = read_trajectory(args.gt, args.format)
     ev = evaluate(est, gt, max_diff=args.max_diff, rpe_delta_m=args.delta)
     if args.plot:

@@ -144,7 +144,9 @@ def carmen_scans(path: Path, topic: Optional[str] = None,
     """
     Count and lazily yield the 2-D laser scans of a CARMEN log, with their wheel odometry.
 
-    ``topic`` is the laser message name (default: the front laser).
+    ``topic`` is the laser message name (default: the front laser). The wheel odometry of a
+    scan is its laser pose, except in a corrected log (GMapping's ``*.gfs.log``, whose laser
+    poses are the SLAM estimate): there it is None, and a warning says so.
 
     Stamps that do not increase in file order are repaired
     (:func:`rangereg_ros.carmen.monotonic_stamps`) and counted in one warning.
@@ -156,10 +158,15 @@ def carmen_scans(path: Path, topic: Optional[str] = None,
         on_skip(f'{path}: {changed} of {len(readings)} scan stamps did not increase in file '
                 'order and were repaired')
     name = readings[0].message if readings else 'laser'
+    wheel = [r.laser_pose for r in readings]
+    if log.corrected:
+        on_skip(f'{path}: a corrected log (NEFF lines): its laser poses are a SLAM estimate, '
+                'not wheel odometry, and are not used as a prior')
+        wheel = [None] * len(readings)
 
     def gen():
-        for i, (r, t) in enumerate(zip(readings, stamps)):
-            odom = pose2d_to_matrix(r.laser_pose)[0] if r.laser_pose is not None else None
+        for i, (r, t, w) in enumerate(zip(readings, stamps, wheel)):
+            odom = pose2d_to_matrix(w)[0] if w is not None else None
             yield InputScan(i, float(t), r.points(), None, f'{name}[{i}]', odom=odom)
     return len(readings), gen()
 
