@@ -212,3 +212,32 @@ def test_laser_alone_keeps_track_through_the_intel_logs_crowded_start():
     rot = np.degrees(np.abs(np.arctan2(E[:, 1, 0], E[:, 0, 0])))
     assert np.median(trans) < 0.04 and np.percentile(trans, 95) < 0.6
     assert np.percentile(rot, 95) < 2.0
+
+
+def test_the_correlative_window_covers_a_gap_in_the_stream():
+    # a constant-velocity prediction is off by the change of velocity times the time it
+    # bridges: after a 2 s gap the search spans window_speed x 2 s (keyframe logs, drops)
+    seq = make_sequence('indoor', 'laser2d', frames=40, seed=1)
+    scans = list(seq.scans())
+    cfg = node_configs('planar_2d')
+    c = cfg.pipeline.correlative
+    base = (c.linear_window, np.radians(c.angular_window_deg))
+    pipe = ScanPipeline(cfg.registration, cfg.pipeline)
+    for s in scans[:10]:
+        pipe.process(s.points[:, :2], s.stamp)
+        assert pipe._windows() == pytest.approx(base)
+    gap = scans[10].stamp + 2.0                 # the same scan, 2 s after the last
+    pipe.process(scans[10].points[:, :2], gap)
+    lin, ang = pipe._windows()
+    assert lin == pytest.approx(c.window_speed * (gap - scans[9].stamp))
+    assert np.degrees(ang) == pytest.approx(c.window_turn_rate_deg * (gap - scans[9].stamp))
+    # a wheel-odometry guess is not the motion prior: the window stays
+    pipe.process(scans[11].points[:, :2], gap + 2.0, guess_T_odom_sensor=pipe.pose)
+    assert pipe._windows() == pytest.approx(base)
+    fixed = ScanPipeline(cfg.registration, node_configs(
+        'planar_2d', {'correlative.window_speed': 0.0,
+                      'correlative.window_turn_rate_deg': 0.0}).pipeline)
+    for s in scans[:10]:
+        fixed.process(s.points[:, :2], s.stamp)
+    fixed.process(scans[10].points[:, :2], gap)
+    assert fixed._windows() == pytest.approx(base)

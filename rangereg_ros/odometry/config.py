@@ -163,6 +163,13 @@ class CorrelativeConfig:
     angular_window_deg: float = field(default=12.0, metadata={
         'doc': 'half-width of the search in yaw around the prediction [deg]',
         'range': (0.0, 180.0)})
+    window_speed: float = field(default=1.0, metadata={
+        'doc': 'without an external guess (wheel odometry) and with regular stamps, the '
+               'linear window grows to this speed times the time since the last scan when '
+               'that is wider (a gap in the stream, a log of keyframes) [m/s]; 0: fixed',
+        'range': (0.0, 100.0)})
+    window_turn_rate_deg: float = field(default=45.0, metadata={
+        'doc': 'the same for the yaw window [deg/s]; 0: fixed', 'range': (0.0, 3600.0)})
     angular_step_deg: float = field(default=0.5, metadata={
         'doc': 'yaw step of the search lattice [deg] (x, y step: resolution)',
         'range': (0.01, 10.0)})

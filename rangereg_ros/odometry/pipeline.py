@@ -240,6 +240,7 @@ class ScanPipeline:
         self.delta_dt = 0.0             # seconds the last motion took
         # of the last 50 stamp intervals, which differed from the one before by > 2.5x
         self._dt_jumps: Deque[bool] = deque(maxlen=50)
+        self._prior_dt = 0.0            # seconds the motion prior bridges (see _windows)
         # unit directions (odom frame) of the weak directions that took the whole motion from
         # the prior at the last scan (the hysteresis of _prior_where_degenerate)
         self._degenerate_latched = np.zeros((0, 3))
@@ -391,6 +392,9 @@ class ScanPipeline:
             pts = deskew_points(pts, t - sweep_offset, self.delta, self.delta_dt)
         guess = guess_T_odom_sensor if guess_T_odom_sensor is not None \
             else self.predict(stamp_s)
+        # the correlative windows grow with the time the motion prior bridges
+        self._prior_dt = dt if guess_T_odom_sensor is None and not self.stamps_jitter \
+            and self.config.motion_prior != 'constant_increment' else 0.0
         if self.planar:
             guess = project_planar(guess)
         source, source_rows = pts, None
@@ -531,7 +535,7 @@ class ScanPipeline:
             return min(tries, key=lambda rp: rp[0].rmse)
         cfg = self.config.correlative
         refs = [guess, self.pose] if cfg.include_rest else [guess]
-        scale = np.maximum([cfg.linear_window, np.radians(cfg.angular_window_deg)], 1e-3)
+        scale = np.maximum(self._windows(), 1e-3)
         scores = [grid.score(p, pts) - cfg.prior_weight * min(
             np.sum((np.array([np.hypot(*(p[:2, 3] - r[:2, 3])),
                               np.arctan2(r[0, 0] * p[1, 0] - r[1, 0] * p[0, 0],
@@ -556,12 +560,29 @@ class ScanPipeline:
         self._csm_cache = (target, grid)
         return grid
 
+    def _windows(self) -> Tuple[float, float]:
+        """
+        Half-widths of the correlative search [m, rad] for the scan being registered.
+
+        The configured windows, widened to ``window_speed`` and ``window_turn_rate_deg``
+        times the time since the last scan when the prediction is the motion prior's over
+        regular stamps: a constant-velocity prediction is off by the change of velocity
+        times that time, which a gap in the stream (dropped scans, a log of keyframes such
+        as GMapping's corrected logs, one scan a metre or half a radian) makes larger than
+        any fixed window.
+        """
+        cfg = self.config.correlative
+        dt = self._prior_dt
+        return (max(cfg.linear_window, cfg.window_speed * dt),
+                np.radians(max(cfg.angular_window_deg, cfg.window_turn_rate_deg * dt)))
+
     def _correlative_pose(self, grid: Any, pts: np.ndarray, guess: Transform) -> Transform:
         """Search the table around ``guess`` (and the last pose); the best lattice pose."""
         cfg = self.config.correlative
         self.correlative_searches = getattr(self, 'correlative_searches', 0) + 1
+        linear, angular = self._windows()
         match = correlative_match(
-            grid, pts, guess, cfg.linear_window, np.radians(cfg.angular_window_deg),
+            grid, pts, guess, linear, angular,
             np.radians(cfg.angular_step_deg), cfg.coarse_factor, cfg.max_points,
             extra=pose2d(self.pose) if cfg.include_rest else None)
         return match.T
