@@ -114,8 +114,11 @@ def test_laser_odometry_beats_the_wheels_on_fr079s_benchmark_relations(tmp_path,
     # the measure on a real log: local relation error, translation and rotation
     out = tmp_path / 'fr079.tum'
     assert main(['odometry', str(RADISH / 'fr079.clf.bz2'), '--limit', '500', '--out',
-                 str(out), '--quiet']) == 0
-    capsys.readouterr()
+                 str(out), '--quiet', '--relations',
+                 str(RELATIONS / 'fr079.relations.xz')]) == 0
+    text = capsys.readouterr().out
+    assert 'relations fr079.relations.xz: 107 of 1685 have both scans; local' in text
+    assert '  wheel odometry, local: 0.032 +- 0.020 m, 0.94 +- 1.46 deg (107 relations)' in text
     rel = read_relations(RELATIONS / 'fr079.relations.xz')
     from rangereg_ros.eval.trajectory import read_tum
     est = read_tum(out)

@@ -20,6 +20,7 @@ import numpy as np
 from rangereg_ros.cli import parse_sets
 from rangereg_ros.cli.evaluate import format_table
 from rangereg_ros.core.geometry import invert
+from rangereg_ros.eval.relations import LOCAL_SPAN_S, read_relations, relation_errors
 from rangereg_ros.eval.trajectory import deviation, evaluate, read_trajectory, write_trajectory
 from rangereg_ros.odometry.config import LASER_PRESET, NODE_DEFAULT_PRESET
 from rangereg_ros.odometry.offline import MapCollector, odometry_run, OdometryRun
@@ -56,6 +57,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help='top view of the trajectory (and kiss-icp\'s, the ground truth\'s and '
                    'the wheel odometry\'s when present) over the aligned scans')
     p.add_argument('--limit', type=int, default=0, help='process at most N scans')
+    p.add_argument('--relations', metavar='FILE', default=None,
+                   help='score the run against a SLAM-benchmark relations file (Kuemmerle et '
+                   'al. 2009; by the stamps as the log wrote them), with the wheel odometry '
+                   'over the same relations when the input has it')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     return p
 
@@ -96,11 +101,15 @@ def run(args) -> int:
     bar = None if args.quiet else progress_bar()
     collect = MapCollector() if args.plot else None
     degenerate = []
+    relations = read_relations(args.relations) if args.relations else None
+    log_stamps, wheel = [], []
 
     def on_scan(scan, res) -> None:
         degenerate.append(max((d[3] for d in res.degenerate_directions), default=0.0))
         if collect is not None:
             collect(scan, res)
+        log_stamps.append(scan.stamp_s if scan.log_stamp_s is None else scan.log_stamp_s)
+        wheel.append(scan.odom)
     odo = odometry_run(args.input, args.config, parse_sets(args.set), args.topic,
                        args.scan_rate, args.limit, not args.no_wheel_odometry,
                        args.crosscheck, args.gt, stamped=args.format == 'tum', progress=bar,
@@ -142,6 +151,8 @@ def run(args) -> int:
               f'{kiss_path}; '
               f'deviation from ours: mean {dt.mean():.4f} m, max {dt.max():.4f} m, final '
               f'{dt[-1]:.4f} m / {np.degrees(dr[-1]):.3f} deg ({dev_path})')
+    if relations is not None:
+        print(relations_summary(relations, log_stamps, poses, wheel, args.relations))
     gt = odo.ground_truth
     if args.plot:
         tracks = [('ours', poses)]
@@ -163,6 +174,19 @@ def run(args) -> int:
             print(format_table(evaluate(read_trajectory(kiss_path, args.format), gt),
                                'kiss-icp vs ground truth'))
     return 0
+
+
+def relations_summary(relations, stamps, poses, wheel, name: str) -> str:
+    """Lines scoring ``poses`` (and the wheels, where every scan had them) on ``relations``."""
+    local = relation_errors(stamps, poses, relations)
+    every = relation_errors(stamps, poses, relations, max_span_s=None)
+    lines = [f'relations {Path(name).name}: {int(local.found.sum())} of {len(relations)} '
+             f'have both scans; local (span <= {LOCAL_SPAN_S:g} s) {local.line()}; '
+             f'all {every.line()}']
+    if wheel and all(w is not None for w in wheel):
+        w = relation_errors(stamps, np.array(wheel), relations)
+        lines.append(f'  wheel odometry, local: {w.line()}')
+    return '\n'.join(lines)
 
 
 def plot_map(path: str, cloud: np.ndarray, tracks, title: str) -> None:

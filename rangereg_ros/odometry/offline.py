@@ -49,6 +49,7 @@ class InputScan:
     name: str
     error: str = ''          # set (points empty) when the scan could not be read
     odom: Optional[np.ndarray] = None   # 4x4 T_odom_sensor of the wheel odometry at the scan
+    log_stamp_s: Optional[float] = None  # the stamp as the log wrote it, where it was repaired
 
 
 @dataclass
@@ -167,7 +168,8 @@ def carmen_scans(path: Path, topic: Optional[str] = None,
     def gen():
         for i, (r, t, w) in enumerate(zip(readings, stamps, wheel)):
             odom = pose2d_to_matrix(w)[0] if w is not None else None
-            yield InputScan(i, float(t), r.points(), None, f'{name}[{i}]', odom=odom)
+            yield InputScan(i, float(t), r.points(), None, f'{name}[{i}]', odom=odom,
+                            log_stamp_s=None if t == r.stamp_s else r.stamp_s)
     return len(readings), gen()
 
 
