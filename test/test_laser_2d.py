@@ -215,8 +215,8 @@ def test_laser_alone_keeps_track_through_the_intel_logs_crowded_start():
 
 
 def test_the_correlative_window_covers_a_gap_in_the_stream():
-    # a constant-velocity prediction is off by the change of velocity times the time it
-    # bridges: after a 2 s gap the search spans window_speed x 2 s (keyframe logs, drops)
+    # a motion-prior prediction is off by the change of velocity times the time it bridges:
+    # after a 1.5 s gap the search spans window_speed x 1.6 s (keyframe logs, drops), capped
     seq = make_sequence('indoor', 'laser2d', frames=40, seed=1)
     scans = list(seq.scans())
     cfg = node_configs('planar_2d')
@@ -226,13 +226,16 @@ def test_the_correlative_window_covers_a_gap_in_the_stream():
     for s in scans[:10]:
         pipe.process(s.points[:, :2], s.stamp)
         assert pipe._windows() == pytest.approx(base)
-    gap = scans[10].stamp + 2.0                 # the same scan, 2 s after the last
+    gap = scans[10].stamp + 1.5                 # the same scan, 1.6 s after the last
     pipe.process(scans[10].points[:, :2], gap)
     lin, ang = pipe._windows()
     assert lin == pytest.approx(c.window_speed * (gap - scans[9].stamp))
     assert np.degrees(ang) == pytest.approx(c.window_turn_rate_deg * (gap - scans[9].stamp))
+    # a 10 s gap: the caps (the search's memory grows with the window's square)
+    pipe.process(scans[11].points[:, :2], gap + 10.0)
+    assert pipe._windows() == pytest.approx((c.window_max, np.radians(c.angular_window_max_deg)))
     # a wheel-odometry guess is not the motion prior: the window stays
-    pipe.process(scans[11].points[:, :2], gap + 2.0, guess_T_odom_sensor=pipe.pose)
+    pipe.process(scans[12].points[:, :2], gap + 12.0, guess_T_odom_sensor=pipe.pose)
     assert pipe._windows() == pytest.approx(base)
     fixed = ScanPipeline(cfg.registration, node_configs(
         'planar_2d', {'correlative.window_speed': 0.0,

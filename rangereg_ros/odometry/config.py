@@ -164,12 +164,18 @@ class CorrelativeConfig:
         'doc': 'half-width of the search in yaw around the prediction [deg]',
         'range': (0.0, 180.0)})
     window_speed: float = field(default=1.0, metadata={
-        'doc': 'without an external guess (wheel odometry) and with regular stamps, the '
-               'linear window grows to this speed times the time since the last scan when '
-               'that is wider (a gap in the stream, a log of keyframes) [m/s]; 0: fixed',
+        'doc': 'without an external guess (wheel odometry), the linear window grows to this '
+               'speed times the time since the last scan when that is wider (a gap in the '
+               'stream, a log of keyframes), up to window_max [m/s]; 0: fixed',
         'range': (0.0, 100.0)})
     window_turn_rate_deg: float = field(default=45.0, metadata={
-        'doc': 'the same for the yaw window [deg/s]; 0: fixed', 'range': (0.0, 3600.0)})
+        'doc': 'the same for the yaw window, up to angular_window_max_deg [deg/s]; 0: fixed',
+        'range': (0.0, 3600.0)})
+    window_max: float = field(default=2.0, metadata={
+        'doc': 'largest linear half-width the window grows to [m] (the search\'s memory '
+               'grows with its square)', 'range': (0.0, 20.0)})
+    angular_window_max_deg: float = field(default=90.0, metadata={
+        'doc': 'largest yaw half-width the window grows to [deg]', 'range': (0.0, 180.0)})
     angular_step_deg: float = field(default=0.5, metadata={
         'doc': 'yaw step of the search lattice [deg] (x, y step: resolution)',
         'range': (0.01, 10.0)})

@@ -393,8 +393,7 @@ class ScanPipeline:
         guess = guess_T_odom_sensor if guess_T_odom_sensor is not None \
             else self.predict(stamp_s)
         # the correlative windows grow with the time the motion prior bridges
-        self._prior_dt = dt if guess_T_odom_sensor is None and not self.stamps_jitter \
-            and self.config.motion_prior != 'constant_increment' else 0.0
+        self._prior_dt = dt if guess_T_odom_sensor is None else 0.0
         if self.planar:
             guess = project_planar(guess)
         source, source_rows = pts, None
@@ -565,16 +564,19 @@ class ScanPipeline:
         Half-widths of the correlative search [m, rad] for the scan being registered.
 
         The configured windows, widened to ``window_speed`` and ``window_turn_rate_deg``
-        times the time since the last scan when the prediction is the motion prior's over
-        regular stamps: a constant-velocity prediction is off by the change of velocity
-        times that time, which a gap in the stream (dropped scans, a log of keyframes such
-        as GMapping's corrected logs, one scan a metre or half a radian) makes larger than
-        any fixed window.
+        times the time since the last scan (at most ``window_max`` and
+        ``angular_window_max_deg``) when the prediction is the motion prior's: a
+        constant-velocity prediction is off by the change of velocity times that time (a
+        constant-increment one, by the change of motion since the last scan, which the
+        speeds over that time bound as well), which a gap in the stream (dropped scans, a
+        log of keyframes such as GMapping's corrected logs, one scan a metre or half a
+        radian) makes larger than any fixed window.
         """
         cfg = self.config.correlative
         dt = self._prior_dt
-        return (max(cfg.linear_window, cfg.window_speed * dt),
-                np.radians(max(cfg.angular_window_deg, cfg.window_turn_rate_deg * dt)))
+        return (max(cfg.linear_window, min(cfg.window_speed * dt, cfg.window_max)),
+                np.radians(max(cfg.angular_window_deg,
+                               min(cfg.window_turn_rate_deg * dt, cfg.angular_window_max_deg))))
 
     def _correlative_pose(self, grid: Any, pts: np.ndarray, guess: Transform) -> Transform:
         """Search the table around ``guess`` (and the last pose); the best lattice pose."""
