@@ -37,6 +37,7 @@ sys.path.insert(0, str(REPO))
 
 from common import DATA, steady_allocator, with_point_noise  # noqa: E402
 from rangereg_ros import messages  # noqa: E402
+from rangereg_ros.cli import parse_sets  # noqa: E402
 from rangereg_ros.bag import cloud_message, typestore  # noqa: E402
 from rangereg_ros.cli.simulate import TIME_CONVENTIONS, time_column  # noqa: E402
 from rangereg_ros.core.geometry import transform_error  # noqa: E402
@@ -130,8 +131,12 @@ def _convention_draw(seq, base, sim, preset, conventions, draw, drifts):
               f'({time.monotonic() - t0:.0f} s)'
 
 
+#: ``--set KEY=VALUE`` overrides, applied to every run of ours on top of the row's own
+EXTRA: dict = {}
+
+
 def run_one(scans, preset: str, ovr, crosscheck: bool):
-    configs = node_configs(preset, ovr)
+    configs = node_configs(preset, {**ovr, **EXTRA})
     return run_pipeline(iter(scans), configs, crosscheck=crosscheck, on_skip=lambda m: None)
 
 
@@ -237,7 +242,10 @@ def main() -> int:
     ap.add_argument('--convention-draws', type=int, default=0, metavar='K',
                     help='also run each convention on K copies of the sweeps with 10 um of '
                     'point noise and print the mean drift per convention')
+    ap.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
+                    help='parameter override for every run of ours (repeatable)')
     args = ap.parse_args()
+    EXTRA.update(parse_sets(args.set))
     conventions = [] if args.conventions == 'none' else list(TIME_CONVENTIONS) \
         if args.conventions == 'all' else args.conventions.split(',')
     unknown = [c for c in conventions if c not in TIME_CONVENTIONS]

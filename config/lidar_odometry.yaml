@@ -7,6 +7,9 @@
 # per scan, 120 vs 94 ms, on bench/node_throughput.py's street canyon at the same error, and the
 # same drift on bench/odometry.py's sequences). Measured against 1.5 and 2 edges and 1.5x
 # coarser source voxels: see bench/odometry.py and bench/node_throughput.py.
+# The map features a point when a scan is first matched to it (lazy_features), not when it
+# enters the map: on the real two-scan outdoor pair 14.2 -> 11.4 ms a run, sequences the same
+# time at lower drift (bench/odometry.py; README, session 9).
 /**:
   ros__parameters:
     sampling:
@@ -31,3 +34,5 @@
       rotation_tol: 1.0e-4
     schedule:
       scales: [1.0]
+    local_map:
+      lazy_features: true

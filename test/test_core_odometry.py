@@ -145,6 +145,32 @@ def test_a_deferred_map_update_gives_the_same_poses_and_map(indoor):
     assert np.array_equal(later.map_points(), now.map_points())     # map_points flushes
 
 
+def test_lazy_map_features_are_computed_for_the_matched_points_only(indoor):
+    scans, _ = indoor
+    eager = lidar_pipeline(**{'local_map.lazy_features': False})
+    lazy = lidar_pipeline(**{'local_map.lazy_features': True})
+    for sc in scans[:8]:
+        a = eager.process(sc.points, sc.stamp)
+        b = lazy.process(sc.points, sc.stamp)
+        # a point is featured from the map points inserted with it or before, as at its
+        # insertion: the same poses and maps (until evictions thin a neighbourhood)
+        np.testing.assert_array_equal(a.T_odom_sensor, b.T_odom_sensor)
+    np.testing.assert_array_equal(eager.map.points, lazy.map.points)
+    assert eager.map.num_pending < 0.05 * len(eager.map)
+    pending = lazy.map.num_pending
+    assert 0.3 * len(lazy.map) < pending < len(lazy.map)      # most points never read
+    done = np.flatnonzero(~lazy.map._pending)
+    np.testing.assert_allclose(lazy.map.features().covariances[done],
+                               eager.map.features().covariances[done], rtol=0, atol=1e-12)
+    assert lazy.map.ensure_features(done) == 0                  # nothing left to do
+    assert lazy.map.ensure_features() > 0                       # every row (a whole read)
+    assert lazy.map.num_pending == eager.map.num_pending        # those without 3 neighbours
+    # all the same but the few that lacked neighbours at insertion (featured when retried)
+    differ = np.abs(lazy.map.features().covariances
+                    - eager.map.features().covariances).max(axis=(1, 2)) > 1e-12
+    assert np.count_nonzero(differ) <= 1e-3 * len(lazy.map)
+
+
 def test_no_k_d_tree_is_built_over_the_incremental_map(indoor):
     scans, _ = indoor
     pipe = lidar_pipeline()

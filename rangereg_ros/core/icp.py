@@ -180,7 +180,8 @@ class Registration:
     # ------------------------------------------------------------------ target
     def prepare_target(self, target: Any, normals: Optional[FloatArray] = None,
                        organized_shape=None, features: Optional[LocalFeatures] = None,
-                       resolution: float = 0.0, index: Any = None) -> PreparedTarget:
+                       resolution: float = 0.0, index: Any = None,
+                       ensure_features: Any = None) -> PreparedTarget:
         """
         Build search structures and features for every schedule level.
 
@@ -189,6 +190,8 @@ class Registration:
         automatic length scale (a map keeps its voxel edge). ``index`` (a nearest-neighbour
         index over exactly these points, e.g. a map's voxel hash grid; see
         :meth:`~.matching.TargetLevel.nearest`) replaces the k-d tree of an unsampled target.
+        ``ensure_features(rows)`` (with ``features``: rows computed on demand, e.g. a map's
+        lazily featured points) is called with the rows about to be read (None: all).
         """
         if isinstance(target, PreparedTarget):
             return target
@@ -256,7 +259,8 @@ class Registration:
                 else None,
                 viewpoint=np.array([f.viewpoint_x, f.viewpoint_y, f.viewpoint_z]),
                 normals=normals if whole or normals is None else normals[idx],
-                features=feats, index=index if whole and model is None else None)
+                features=feats, index=index if whole and model is None else None,
+                ensure_features=ensure_features if whole and feats is not None else None)
         levels = [by_level[i] for i in range(len(c.schedule.scales))]
         return PreparedTarget(levels, c.schedule.scales, time.perf_counter() - t0, res)
 
@@ -413,7 +417,7 @@ class Registration:
             corr.source_normals = mn[si]
         if corr.target_normals is None and (self.metric.needs_target_normals
                                             or mn is not None):
-            corr.target_normals = tgt.normals[corr.target_idx]
+            corr.target_normals = tgt.normals_at(corr.target_idx)
         ctx = RejectionContext(scale=scale, source=moved, target=tgt, resolution=res)
         for rej in self.rejectors:
             if len(corr) == 0:

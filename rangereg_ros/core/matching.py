@@ -10,7 +10,7 @@ curvature.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Dict, Optional, Tuple
+from typing import Any, Callable, Dict, Optional, Tuple
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -40,8 +40,13 @@ class TargetLevel:
                  model: Any = None, organized_shape: Optional[Tuple[int, int]] = None,
                  viewpoint: Optional[FloatArray] = None,
                  normals: Optional[Normals] = None,
-                 features: Optional[LocalFeatures] = None, index: Any = None) -> None:
+                 features: Optional[LocalFeatures] = None, index: Any = None,
+                 ensure_features: Optional[Callable[[Optional[np.ndarray]], None]] = None
+                 ) -> None:
         self.points = np.ascontiguousarray(points, dtype=np.float64)
+        # given ``features`` whose rows are computed on demand (a map's, lazily):
+        # ensure_features(rows) fills the given rows (None: all) before they are read
+        self._ensure = ensure_features
         self.model = model
         self.k_neighbors = k_neighbors
         self.covariance_epsilon = covariance_epsilon
@@ -112,7 +117,23 @@ class TargetLevel:
         """Return the GICP covariances of the given rows (computed for those rows only)."""
         if self._cov is not None:
             return self._cov[rows]
-        return plane_covariances(self.features.normals[rows], self.covariance_epsilon)
+        return plane_covariances(self.normals_at(rows), self.covariance_epsilon)
+
+    def normals_at(self, rows: np.ndarray) -> Normals:
+        """Return the normals of the given rows (any index array shape)."""
+        if self._given_normals is not None:
+            return self._given_normals[rows]
+        if self._ensure is not None and self._features is not None:
+            self._ensure(rows)
+            return self._features.normals[rows]
+        return self.features.normals[rows]
+
+    def curvature_at(self, rows: np.ndarray) -> FloatArray:
+        """Return the curvature of the given rows (any index array shape)."""
+        if self._ensure is not None and self._features is not None:
+            self._ensure(rows)
+            return self._features.curvature[rows]
+        return self.features.curvature[rows]
 
     def _grid_neighbours(self) -> Optional[np.ndarray]:
         """
@@ -128,6 +149,8 @@ class TargetLevel:
 
     @property
     def features(self) -> LocalFeatures:
+        if self._ensure is not None and self._features is not None:
+            self._ensure(None)                 # a whole-array read: every row
         if self._features is None:
             nb = self._grid_neighbours()
             self._features = estimate_features(self.points, self.k_neighbors,
@@ -391,10 +414,10 @@ class CompatibleMatcher(Matcher):
     def __call__(self, source, target, max_distance, source_normals=None,
                  source_curvature=None):
         d, jj, valid = _candidates(source, target, self.k, max_distance)
-        cos = np.abs(np.einsum('nkj,nj->nk', target.normals[jj], source_normals))
+        cos = np.abs(np.einsum('nkj,nj->nk', target.normals_at(jj), source_normals))
         valid &= cos >= np.cos(self.max_normal_angle)
         if source_curvature is not None:
-            valid &= (np.abs(target.curvature[jj] - source_curvature[:, None])
+            valid &= (np.abs(target.curvature_at(jj) - source_curvature[:, None])
                       <= self.max_curvature_difference)
         d = np.where(valid, d, np.inf)
         best = np.argmin(d, axis=1)

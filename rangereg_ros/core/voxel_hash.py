@@ -243,11 +243,13 @@ def _nearest(queries, radius, edge, offs, coords, state, count, slots, points, m
 
 
 @numba.njit(cache=True)
-def _scan_voxel_k(q, h, count, slots, points, bd, bi, worst):
-    """Merge voxel h's points into the sorted k best (squared distances); the new worst."""
+def _scan_voxel_k(q, h, count, slots, points, bd, bi, worst, birth, max_birth):
+    """Merge voxel h's points (born by max_birth) into the sorted k best; the new worst."""
     kk = bd.shape[0]
     for p in range(count[h]):
         row = slots[h, p]
+        if birth[row] > max_birth:
+            continue
         dx = points[row, 0] - q[0]
         dy = points[row, 1] - q[1]
         dz = points[row, 2] - q[2]
@@ -265,7 +267,9 @@ def _scan_voxel_k(q, h, count, slots, points, bd, bi, worst):
 
 
 @numba.njit(cache=True, parallel=True)
-def _knn(queries, kk, radius, edge, offs, coords, state, count, slots, points, mask):
+def _knn(queries, kk, radius, edge, offs, coords, state, count, slots, points, mask, birth,
+         max_birth):
+    # max_birth: (n,) per query, or (1,) for all
     n = queries.shape[0]
     dist = np.full((n, kk), np.inf)
     idx = np.full((n, kk), -1, dtype=np.int64)
@@ -274,6 +278,9 @@ def _knn(queries, kk, radius, edge, offs, coords, state, count, slots, points, m
         q = queries[qi]
         bd = dist[qi]
         bi = idx[qi]
+        limit = max_birth[0]
+        if max_birth.shape[0] > 1:
+            limit = max_birth[qi]
         worst = radius * radius
         ci, cj, ck = _cell(q, 0.0, inv)
         face = _face_gap(q, ci, cj, ck, edge)
@@ -282,7 +289,8 @@ def _knn(queries, kk, radius, edge, offs, coords, state, count, slots, points, m
             if h == -2:
                 break
             if h >= 0:
-                worst = _scan_voxel_k(q, h, count, slots, points, bd, bi, worst)
+                worst = _scan_voxel_k(q, h, count, slots, points, bd, bi, worst, birth,
+                                      limit)
         for m in range(kk):
             if bi[m] >= 0:
                 bd[m] = np.sqrt(bd[m])
@@ -490,13 +498,24 @@ class VoxelHashGrid:
                         self._state, self._count, self._slots, self._points, self._mask,
                         self._birth, limit)
 
-    def knn(self, queries: Points, k: int, max_distance: float
+    def knn(self, queries: Points, k: int, max_distance: float, max_birth: Any = -1
             ) -> Tuple[np.ndarray, np.ndarray]:
-        """(N, k) distances (ascending) and rows of the k nearest within ``max_distance``."""
+        """
+        (N, k) distances (ascending) and rows of the k nearest within ``max_distance``.
+
+        ``max_birth`` >= 0: only the points inserted by that :meth:`insert` call or earlier;
+        an (N,) array gives each query its own limit (-1: none).
+        """
         q = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
         r = self._radius(max_distance)
+        limit = np.atleast_1d(np.asarray(max_birth, dtype=np.int64)).copy()
+        if limit.shape[0] not in (1, q.shape[0]):
+            raise ValueError(f'max_birth: one limit or one per query, got {limit.shape[0]} '
+                             f'for {q.shape[0]} queries')
+        limit[limit < 0] = np.iinfo(np.int64).max
         return _knn(q, int(k), r, self.edge, _ring_offsets(r, self.edge), self._coords,
-                    self._state, self._count, self._slots, self._points, self._mask)
+                    self._state, self._count, self._slots, self._points, self._mask,
+                    self._birth, limit)
 
     def _radius(self, max_distance: float) -> float:
         r = float(max_distance)

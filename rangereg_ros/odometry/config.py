@@ -80,6 +80,10 @@ class LocalMapConfig:
                'what it saw lately, not against its first pass there, which carries the drift '
                'of the whole loop',
         'range': (0.0, 1.0e6)})
+    lazy_features: bool = field(default=False, metadata={
+        'doc': 'compute a map point\'s surface features when a registration first reads them '
+               '(a scan matched to it), not when it enters the map: many map points are never '
+               'matched; false: at insertion (off the scan path with a deferred update)'})
     insert_fraction: float = field(default=0.5, metadata={
         'doc': 'a scan is thinned to one point per (fraction x voxel_size) cell before insertion',
         'range': (0.01, 1.0)})

@@ -74,6 +74,10 @@ class VoxelMap:
         self._travel_first = 0
         self._feat = np.zeros((0, _F_WIDTH))
         self._pending_rows = np.zeros(0, dtype=bool)
+        # lazy featuring: the update count at which a row last had too few neighbours (it is
+        # not tried again before the map changes); -1: never
+        self._failed_at = np.zeros(0, dtype=np.int64)
+        self._updates = 0
 
     @property
     def _pending(self) -> np.ndarray:
@@ -113,9 +117,12 @@ class VoxelMap:
                 feat[:n0] = self._feat[:n0]
                 pend = np.zeros(cap, dtype=bool)
                 pend[:n0] = self._pending_rows[:n0]
-                self._feat, self._pending_rows = feat, pend
+                failed = np.full(cap, -1, dtype=np.int64)
+                failed[:n0] = self._failed_at[:n0]
+                self._feat, self._pending_rows, self._failed_at = feat, pend, failed
             self._feat[n0:n] = 0.0
             self._pending_rows[n0:n] = True
+            self._failed_at[n0:n] = -1
         return int(np.count_nonzero(accepted))
 
     def update(self, points_odom: np.ndarray, origin: np.ndarray,
@@ -128,6 +135,7 @@ class VoxelMap:
         Returns (points added, points removed).
         """
         cfg = self.config
+        self._updates += 1
         origin = np.asarray(origin, dtype=np.float64)
         if self._last_origin is not None:
             self.travelled += float(np.linalg.norm(origin - self._last_origin))
@@ -151,7 +159,8 @@ class VoxelMap:
             if self.keep_features:
                 self._feat[holes] = self._feat[donors]
                 self._pending_rows[holes] = self._pending_rows[donors]
-        if self.keep_features:
+                self._failed_at[holes] = self._failed_at[donors]
+        if self.keep_features and not cfg.lazy_features:
             self.compute_pending_features(origin)
         return added, removed
 
@@ -178,15 +187,57 @@ class VoxelMap:
         """
         if not self.keep_features:
             return 0
-        rows = np.flatnonzero(self._pending)
+        return self._feature_rows(np.flatnonzero(self._pending), viewpoint)
+
+    def ensure_features(self, rows: Optional[np.ndarray] = None) -> int:
+        """
+        Feature the pending points among ``rows`` (None: every pending point) now.
+
+        The lazy map's hook (``lazy_features``): the registration calls it with the rows it
+        is about to read. A point's neighbours are the map points inserted with it or
+        before (:attr:`VoxelHashGrid.birth`), as when it was featured at its insertion; only
+        the points evicted since are missing (a point that had fewer than three then takes
+        every neighbour the map holds when it is next tried). (Taking every neighbour it has
+        by the time it is read gave 0.018 against 0.061 % drift on the simulated street, but
+        let the floor of test_degeneracy's tunnel wander 19 mm in 24 scans, where the later
+        points' poses come from the motion prior.) Normals are oriented towards the latest sensor
+        position. A point with fewer than three neighbours is tried again only once the map
+        has changed. Returns the number of points featured.
+        """
+        if not self.keep_features:
+            return 0
+        pend = self._pending
+        if rows is None:
+            todo = np.flatnonzero(pend)
+        else:
+            r = np.asarray(rows).reshape(-1)
+            r = r[(r >= 0) & (r < pend.shape[0])]
+            r = r[pend[r] & (self._failed_at[r] != self._updates)]
+            if r.shape[0] == 0:
+                return 0
+            todo = np.unique(r)
+        view = np.zeros(3) if self._last_origin is None else self._last_origin
+        # one that had too few neighbours then takes what the map holds now, as the eager
+        # map's next update would have given it
+        limit = np.where(self._failed_at[todo] >= 0, -1, self.grid.birth[todo])
+        return self._feature_rows(todo, view, limit)
+
+    def _feature_rows(self, rows: np.ndarray, viewpoint: np.ndarray, max_birth: Any = -1
+                      ) -> int:
+        """
+        PCA features of the map points ``rows`` (distinct); see compute_pending_features.
+
+        ``max_birth``: neighbours only from insertions up to it (per row, or one for all).
+        """
         if rows.shape[0] == 0:
             return 0
         pts = self.grid.points
         q = pts[rows]
-        _, idx = self.grid.knn(q, self.feature_k, self.feature_radius)
+        _, idx = self.grid.knn(q, self.feature_k, self.feature_radius, max_birth)
         cov, cnt = neighbourhood_covariances(pts, idx)
         ok = cnt >= 3
         if not ok.all():
+            self._failed_at[rows[~ok]] = self._updates
             rows, q, cov = rows[ok], q[ok], cov[ok]
         if rows.shape[0] == 0:
             return 0

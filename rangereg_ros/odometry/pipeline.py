@@ -196,9 +196,12 @@ class ScanPipeline:
         if not self.incremental:
             return self._reg.prepare_target(self.map.points)
         feats = self.map.features() if self.map.keep_features else None
+        lazy = self.map.ensure_features if feats is not None and \
+            self.config.local_map.lazy_features else None
         return self._reg.prepare_target(self.map.points, features=feats,
                                         resolution=self.config.local_map.voxel_size,
-                                        index=GridView(self.map.grid, self._target_birth))
+                                        index=GridView(self.map.grid, self._target_birth),
+                                        ensure_features=lazy)
 
     def _add_to_map(self, points_odom: np.ndarray, origin: np.ndarray, thinned: bool,
                     constrained: bool = True) -> None:
