@@ -81,6 +81,10 @@ def test_voxel_keys_and_downsampling_match_the_reference(edge):
         d = np.linalg.norm(pts[g] - pts[g].mean(axis=0), axis=1)
         assert np.linalg.norm(pts[r] - pts[g].mean(axis=0)) <= d.min() + 1e-12
     assert not by_key                 # one point in every voxel
+    # planar points are voxelised as points at z = 0
+    flat = pts[:, :2].copy()
+    assert np.array_equal(voxel_downsample(flat, edge),
+                          voxel_downsample(np.column_stack([flat, np.zeros(len(flat))]), edge))
 
 
 @pytest.mark.parametrize('dtype', [np.float32, np.float64])

@@ -28,6 +28,7 @@ def warm_up() -> float:
     geometry.rotate_covariances(np.eye(3), eye, np.zeros(1, dtype=np.int64))
     pts = np.array([[0.1, 0.2, 0.3], [0.2, 0.2, 0.2], [1.5, 0.0, 0.0]])
     voxel.voxel_keys(pts, 1.0)
+    voxel.voxel_downsample(pts, 1.0)
     for dtype in (np.float32, np.float64):
         geometry.range_filter(pts.astype(dtype), None, 0.0, 10.0)
         geometry.range_filter(pts.astype(dtype), np.zeros(3), 0.0, 10.0)

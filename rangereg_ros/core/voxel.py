@@ -37,9 +37,18 @@ def voxel_keys(points: Points, voxel_size: float) -> np.ndarray:
     The key packs the integer voxel coordinates, 21 bits per axis, so it is absolute (the
     same voxel gets the same key in every call, as a map needs) and exact within +-2^20
     voxels of the origin; coordinates beyond that are clamped to the outermost voxel.
+    Planar (N, 2) points are keyed at z = 0 (the kernel read past a 2-column row before).
     """
-    p = np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float64)
+    p = _xyz(points)
     return _keys(p, 1.0 / voxel_size)
+
+
+def _xyz(points: Points) -> np.ndarray:
+    """(N, 3) contiguous float64 coordinates; planar (N, 2) points get z = 0."""
+    p = np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float64)
+    if p.shape[1] < 3:
+        p = np.ascontiguousarray(np.pad(p, ((0, 0), (0, 3 - p.shape[1]))))
+    return p
 
 
 def _sorted_groups(points: Points, voxel_size: float):
@@ -60,12 +69,52 @@ def first_per_voxel(points: Points, voxel_size: float) -> np.ndarray:
     return np.sort(order[starts])
 
 
+@numba.njit(cache=True)
+def _nearest_to_centroid(points, order, starts):
+    """
+    Row of the first point of each voxel run nearest the run's centroid.
+
+    ``order`` sorts ``points`` by voxel and ``starts`` begins each voxel's run in it. The
+    squared distance is summed as (x^2 + z^2) + y^2, the order numpy's einsum used when this
+    was numpy code, so that exact ties fall to the same point as before.
+    """
+    m = starts.shape[0]
+    n = order.shape[0]
+    out = np.empty(m, dtype=np.int64)
+    for g in range(m):
+        a = starts[g]
+        b = starts[g + 1] if g + 1 < m else n
+        cx = cy = cz = 0.0
+        for r in range(a, b):
+            p = order[r]
+            cx += points[p, 0]
+            cy += points[p, 1]
+            cz += points[p, 2]
+        c = b - a
+        cx /= c
+        cy /= c
+        cz /= c
+        best, arg = np.inf, order[a]
+        for r in range(a, b):
+            p = order[r]
+            dx = points[p, 0] - cx
+            dy = points[p, 1] - cy
+            dz = points[p, 2] - cz
+            d2 = (dx * dx + dz * dz) + dy * dy
+            if d2 < best:
+                best, arg = d2, p
+        out[g] = arg
+    return out
+
+
 def voxel_downsample(points: Points, voxel_size: float) -> np.ndarray:
     """
     Return indices of one point per voxel: the point nearest its voxel's centroid (sorted).
 
-    Grouping by sorting, not hashing: a compiled hash grouping (0.6 against 2.0 ms on 69,000
-    points) picks another of two equidistant points, and that alone turned the degeneracy
+    Grouping by sorting, then one compiled pass over the sorted rows (4.0 -> 1.0 ms on the
+    real outdoor scan's 69,000 points at 0.5 m, the same picks as the numpy passes it
+    replaced), not hashing: a compiled hash grouping (0.6 against 2.0 ms on 69,000 points)
+    picks another of two equidistant points, and that alone turned the degeneracy
     test's tunnel from 3 of 8 noise seeds held within 0.2 m to 1 of 8 (the tunnel's
     information ratios hang on which points are kept; see issue 9's closing note).
     """
@@ -73,17 +122,10 @@ def voxel_downsample(points: Points, voxel_size: float) -> np.ndarray:
     if voxel_size <= 0 or n == 0:
         return np.arange(n)
     order, starts = _sorted_groups(points, voxel_size)
-    counts = np.diff(np.r_[starts, n])
-    sp = points[order]
-    centroids = np.add.reduceat(sp, starts, axis=0) / counts[:, None]
-    diff = sp - np.repeat(centroids, counts, axis=0)
-    d2 = np.einsum('ij,ij->i', diff, diff)
-    # the first point of each voxel attaining its minimum distance to the centroid
-    best = np.repeat(np.minimum.reduceat(d2, starts), counts)
-    hit = np.flatnonzero(d2 <= best)
-    first = hit[np.r_[True, np.searchsorted(starts, hit[1:], 'right')
-                      != np.searchsorted(starts, hit[:-1], 'right')]]
-    return np.sort(order[first])
+    p = _xyz(points)
+    # the first point of each voxel (in the sort's order) attaining its minimum distance to
+    # the centroid, in one compiled pass over the sorted rows
+    return np.sort(_nearest_to_centroid(p, order, starts))
 
 
 def voxel_count(points: Points, voxel_size: float) -> int:
