@@ -106,6 +106,16 @@ def test_cli_evaluate_scores_a_trajectory_against_relations(tmp_path, capsys):
     out = capsys.readouterr().out
     assert '29 of 29 relations have both scans' in out
     assert '(29 relations)' in out and '0.003 +- 0.018 m' in out        # 0.1 m / 29
+    plot = tmp_path / 'rel.png'
+    assert main(['evaluate', str(tmp_path / 'est.tum'), '--relations', str(rel_path),
+                 '--plot', str(plot)]) == 0
+    assert plot.stat().st_size > 10_000 and 'plot written' in capsys.readouterr().out
+    assert main(['evaluate', str(tmp_path / 'est.tum'), '--relations', str(rel_path),
+                 '--json']) == 0
+    import json
+    js = json.loads(capsys.readouterr().out)
+    assert js['local']['scored'] == 29 and js['local']['translation_mean_m'] == \
+        pytest.approx(0.1 / 29, abs=1e-6)
     assert main(['evaluate', str(tmp_path / 'est.tum')]) == 2
     assert 'give a ground-truth trajectory GT, or --relations' in capsys.readouterr().err
 

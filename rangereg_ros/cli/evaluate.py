@@ -13,6 +13,8 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
+
 from rangereg_ros.cli import CliError
 from rangereg_ros.eval.relations import LOCAL_SPAN_S, read_relations, relation_errors
 from rangereg_ros.eval.trajectory import Evaluation, evaluate, read_trajectory
@@ -115,7 +117,33 @@ def relations_report(est, args) -> dict:
     tol = args.max_diff
     local = relation_errors(est.stamps, est.poses, rel, max_diff=tol, max_span_s=args.max_span)
     every = relation_errors(est.stamps, est.poses, rel, max_diff=tol, max_span_s=None)
-    return {'relations': args.relations, 'local': local, 'all': every}
+    return {'relations': args.relations, 'local': local, 'all': every, 'file': rel}
+
+
+def plot_relations(path: str, report: dict, label: str) -> None:
+    """Each relation's translation and rotation error against the time of its first scan."""
+    import matplotlib   # optional and slow to import: only for --plot
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    rel, every, local = report['file'], report['all'], report['local']
+    t0 = float(rel.stamps[:, 0].min())
+    t = rel.stamps[every.used, 0] - t0
+    is_local = local.used[every.used]
+    fig, (ax0, ax1) = plt.subplots(2, 1, figsize=(11, 7), sharex=True)
+    for ax, err, unit in ((ax0, every.translation, 'm'), (ax1, every.rotation_deg, 'deg')):
+        ax.semilogy(t[~is_local], np.maximum(err[~is_local], 1e-6), '.', ms=3, color='0.6',
+                    label=f'loop relations (span > {local.max_span_s:g} s)')
+        ax.semilogy(t[is_local], np.maximum(err[is_local], 1e-6), '.', ms=3, color='C0',
+                    label='local relations')
+        ax.set_ylabel(f'error [{unit}]')
+        ax.grid(True, which='both', alpha=0.3)
+    ax0.set_title(f'{label}: relation error (local {local.line()})')
+    ax0.legend(loc='upper left')
+    ax1.set_xlabel(f'time of the first scan [s after {t0:.3f}]')
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def run(args) -> int:
@@ -123,25 +151,34 @@ def run(args) -> int:
     if args.gt is None and args.relations is None:
         raise CliError('give a ground-truth trajectory GT, or --relations FILE')
     rel = relations_report(est, args) if args.relations else None
+    rel_json = None if rel is None else {'local': rel['local'].summary(),
+                                         'all': rel['all'].summary()}
     if rel is not None:
+        if args.plot and args.gt is None:
+            plot_relations(args.plot, rel, Path(args.est).name)
         if args.json and args.gt is None:
-            print(json.dumps(_clean({'local': rel['local'].summary(),
-                                     'all': rel['all'].summary()})))
+            print(json.dumps(_clean(rel_json)))
             return 0
-        loc = rel['local']
-        print(f'{Path(args.est).name} against {Path(args.relations).name}: '
-              f'{int(loc.found.sum())} of {loc.found.size} relations have both scans '
-              f'(stamps within {args.max_diff:g} s)')
-        print(f'  local (span <= {args.max_span:g} s)  {loc.line()}')
-        print(f'  all relations       {rel["all"].line()}')
+        if not args.json:
+            loc = rel['local']
+            print(f'{Path(args.est).name} against {Path(args.relations).name}: '
+                  f'{int(loc.found.sum())} of {loc.found.size} relations have both scans '
+                  f'(stamps within {args.max_diff:g} s)')
+            print(f'  local (span <= {args.max_span:g} s)  {loc.line()}')
+            print(f'  all relations       {rel["all"].line()}')
         if args.gt is None:
+            if args.plot:
+                print(f'plot written to {args.plot}')
             return 0
     gt = read_trajectory(args.gt, args.format)
     ev = evaluate(est, gt, max_diff=args.max_diff, rpe_delta_m=args.delta)
     if args.plot:
         plot(args.plot, [ev], [Path(args.est).stem])
     if args.json:
-        print(json.dumps(_clean(ev.to_dict())))
+        out = ev.to_dict()
+        if rel_json is not None:
+            out['relations'] = rel_json
+        print(json.dumps(_clean(out)))
     else:
         print(format_table(ev, Path(args.est).name))
         if args.plot:
