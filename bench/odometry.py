@@ -292,18 +292,22 @@ def main() -> int:
             notes += pair_rows(name, target, source, T_ref, presets) + [f'{name}: {note}']
     laser = [f'{log}_2d' for log in LASER_LOGS if wanted is None or f'{log}_2d' in wanted]
     if laser:
-        from laser_2d import real_log                       # noqa: E402 (bench/laser_2d.py)
+        from laser_2d import real_log, reference_of         # noqa: E402 (bench/laser_2d.py)
         print()
         print('real 2-D laser logs (planar_2d defaults; no ground truth: agreement with the '
-              "log's wheel odometry over 1 s windows)")
+              "log's wheel odometry over 1 s windows; intel and fr079: the SLAM benchmark's "
+              'local relations, laser and wheels)')
         print('log        prior                    aligned     ms/scan (wall cpu)  vs wheels '
               'over 1 s: trans median / p95 [m]  rot median / p95 [deg]')
         for name in laser:
+            reference = reference_of(name[:-3])
             for use_wheels in (True, False):
-                print(real_log(name[:-3], args.laser_scans, use_wheels), flush=True)
-        notes.append('*_2d: kiss-icp does not take 2-D scans; the wheel odometry is the '
-                     'reference (it drifts, and fr079\'s logged poses move forward while the '
-                     'robot reverses)')
+                print(real_log(name[:-3], args.laser_scans, use_wheels, reference=reference),
+                      flush=True)
+        notes.append('*_2d: kiss-icp does not take 2-D scans; the references are the wheel '
+                     'odometry (it drifts, and fr079\'s logged poses move forward while the '
+                     "robot reverses) and, for intel and fr079, the benchmark's relations "
+                     '(Kuemmerle et al. 2009) among the scans run')
     print()
     print('ratio = ms/scan / kiss-icp ms/scan (same process, same scans). kiss-icp voxel = '
           'max_range / 100.')
