@@ -5,7 +5,8 @@
 # registration from rest whenever the motion prior leads to a fit 1.5x worse than usual (a
 # jittery stamp or a wrong spin would otherwise put the next scans in the wrong basin).
 # Every scan is also searched exhaustively (correlative scan matching, Olson ICRA 2009: x, y
-# within 0.3 m and yaw within 12 degrees of the prediction, widened to contain the last pose)
+# within 0.3 m and yaw within 12 degrees of the prediction, widened to contain the last pose,
+# and after a gap to 1 m/s and 45 deg/s times the gap, at most 2 m and 90 degrees)
 # on a 5 cm likelihood table of the map, and registered again from the best pose found when
 # ICP ended elsewhere; that alignment replaces the prediction's when its mean likelihood,
 # less 0.05 x (its distance from the prediction or the last pose in window half-widths)^2,
