@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from conftest import DATA_DIR
 import numpy as np
 import pytest
 from rangereg_ros.core.geometry import estimate_features, range_filter, symmetric_eig3
+from rangereg_ros.core.io import read_cloud
+from rangereg_ros.core.voxel import _sorted_groups as voxel_groups
 from rangereg_ros.core.voxel import first_per_voxel, voxel_downsample, voxel_keys
 from scipy.spatial import cKDTree
 
@@ -85,6 +88,29 @@ def test_voxel_keys_and_downsampling_match_the_reference(edge):
     flat = pts[:, :2].copy()
     assert np.array_equal(voxel_downsample(flat, edge),
                           voxel_downsample(np.column_stack([flat, np.zeros(len(flat))]), edge))
+
+
+def _downsample_numpy(points, edge):
+    """Pick as the numpy passes the compiled voxel_downsample replaced (first nearest)."""
+    n = points.shape[0]
+    order, starts = voxel_groups(points, edge)
+    counts = np.diff(np.r_[starts, n])
+    sp = points[order]
+    diff = sp - np.repeat(np.add.reduceat(sp, starts, axis=0) / counts[:, None], counts, axis=0)
+    d2 = np.einsum('ij,ij->i', diff, diff)
+    hit = np.flatnonzero(d2 <= np.repeat(np.minimum.reduceat(d2, starts), counts))
+    first = hit[np.r_[True, np.searchsorted(starts, hit[1:], 'right')
+                      != np.searchsorted(starts, hit[:-1], 'right')]]
+    return np.sort(order[first])
+
+
+@pytest.mark.parametrize('edge', [0.001, 0.002, 0.004])
+def test_downsampling_picks_as_the_numpy_passes_on_quantised_real_scans(edge):
+    # the Stanford scans' coordinates are quantised: many points tie for nearest to a
+    # centroid, and the rounding of the centroid decides which is kept (a different pick
+    # moved the bunny bench's 30/45-degree success rates by 0.02-0.04)
+    pts = read_cloud(DATA_DIR / 'stanford_bunny_scans' / 'bun000.ply').points
+    assert np.array_equal(voxel_downsample(pts, edge), _downsample_numpy(pts, edge))
 
 
 @pytest.mark.parametrize('dtype', [np.float32, np.float64])

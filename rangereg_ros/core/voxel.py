@@ -70,13 +70,49 @@ def first_per_voxel(points: Points, voxel_size: float) -> np.ndarray:
 
 
 @numba.njit(cache=True)
+def _pairwise_sum(points, order, lo, n, col):
+    """
+    Sum of ``points[order[lo:lo + n], col]`` in numpy's pairwise order.
+
+    Blocks of 8 partial sums up to 128 values, halves above (numpy's ``pairwise_sum``), so
+    that the centroids below round exactly as ``np.add.reduceat`` did when this was numpy
+    code: on quantised coordinates (the Stanford scans) exact ties between the points
+    nearest a centroid are common, and the rounding decides them.
+    """
+    if n < 8:
+        res = 0.0
+        for i in range(n):
+            res += points[order[lo + i], col]
+        return res
+    if n <= 128:
+        r = np.empty(8)
+        for j in range(8):
+            r[j] = points[order[lo + j], col]
+        i = 8
+        while i < n - (n % 8):
+            for j in range(8):
+                r[j] += points[order[lo + i + j], col]
+            i += 8
+        res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+        while i < n:
+            res += points[order[lo + i], col]
+            i += 1
+        return res
+    n2 = n // 2
+    n2 -= n2 % 8
+    return (_pairwise_sum(points, order, lo, n2, col)
+            + _pairwise_sum(points, order, lo + n2, n - n2, col))
+
+
+@numba.njit(cache=True)
 def _nearest_to_centroid(points, order, starts):
     """
     Row of the first point of each voxel run nearest the run's centroid.
 
     ``order`` sorts ``points`` by voxel and ``starts`` begins each voxel's run in it. The
-    squared distance is summed as (x^2 + z^2) + y^2, the order numpy's einsum used when this
-    was numpy code, so that exact ties fall to the same point as before.
+    centroid is the first point plus the pairwise sum of the others (a ufunc reduction's
+    order), the squared distance (x^2 + z^2) + y^2 (numpy einsum's), so that exact ties fall
+    to the same point as in the numpy passes this replaced.
     """
     m = starts.shape[0]
     n = order.shape[0]
@@ -84,17 +120,12 @@ def _nearest_to_centroid(points, order, starts):
     for g in range(m):
         a = starts[g]
         b = starts[g + 1] if g + 1 < m else n
-        cx = cy = cz = 0.0
-        for r in range(a, b):
-            p = order[r]
-            cx += points[p, 0]
-            cy += points[p, 1]
-            cz += points[p, 2]
         c = b - a
-        cx /= c
-        cy /= c
-        cz /= c
-        best, arg = np.inf, order[a]
+        first = order[a]
+        cx = (points[first, 0] + _pairwise_sum(points, order, a + 1, c - 1, 0)) / c
+        cy = (points[first, 1] + _pairwise_sum(points, order, a + 1, c - 1, 1)) / c
+        cz = (points[first, 2] + _pairwise_sum(points, order, a + 1, c - 1, 2)) / c
+        best, arg = np.inf, first
         for r in range(a, b):
             p = order[r]
             dx = points[p, 0] - cx
