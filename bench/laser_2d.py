@@ -23,12 +23,12 @@ always``, core/correlative.py); ``--baseline`` adds the rows without it
 parameter for all rows. Both wall-clock and CPU milliseconds per scan are printed: on a shared
 machine the CPU time is the one to compare.
 
-The real-log figures are fragile: a nanometre of noise on every point (``--perturb K``) moves
-the p95 translation agreement with the wheels between 0.057 and 0.117 m on the Intel log and
-between 0.240 and 0.424 m on MIT's (6 runs each), because the first 1e-13 m
-difference between two runs grows, at some scan, into a different decision (a different
-correlative-search peak, an inlier more or less) and a different trajectory from there on.
-Compare the spread of several runs, not one figure.
+The agreement figures used to be fragile: before the 10 m local map (session 8) a nanometre of
+noise on every point (``--perturb K``) moved the Intel log's p95 agreement between 0.057 and
+0.117 m and MIT's between 0.240 and 0.424 m (6 runs each), because the first 1e-13 m
+difference between two runs grew, at some scan, into another decision (another correlative
+peak, an inlier more or less). Since then three draws stay within a few millimetres (README);
+``--perturb`` still shows it. The relation errors are the figures to compare.
 
 Simulator (indoor scene, 2-D laser, 0.25 degree beams over 270 degrees, ground truth): final
 and maximum position error and maximum heading error of the same pipeline.
