@@ -27,8 +27,9 @@ The agreement figures used to be fragile: before the 10 m local map (session 8) 
 noise on every point (``--perturb K``) moved the Intel log's p95 agreement between 0.057 and
 0.117 m and MIT's between 0.240 and 0.424 m (6 runs each), because the first 1e-13 m
 difference between two runs grew, at some scan, into another decision (another correlative
-peak, an inlier more or less). Since then three draws stay within a few millimetres (README);
-``--perturb`` still shows it. The relation errors are the figures to compare.
+peak, an inlier more or less). Since then the draws move less (README: Intel 0.043-0.044 m
+with the wheels, 0.068-0.098 m laser alone, over four); ``--perturb`` still shows it. The
+relation errors are the figures to compare.
 
 Simulator (indoor scene, 2-D laser, 0.25 degree beams over 270 degrees, ground truth): final
 and maximum position error and maximum heading error of the same pipeline.
