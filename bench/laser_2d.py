@@ -57,6 +57,7 @@ from rangereg_ros.cli.odometry import plot_map  # noqa: E402
 from rangereg_ros.core.geometry import invert  # noqa: E402
 from rangereg_ros.eval.relations import (read_relations, relation_errors,  # noqa: E402
                                          relations_of)
+from rangereg_ros.eval.trajectory import relative_errors  # noqa: E402
 from rangereg_ros.odometry.config import LASER_PRESET  # noqa: E402
 from rangereg_ros.odometry.node_config import node_configs  # noqa: E402
 from rangereg_ros.odometry.offline import MapCollector, open_input, run_pipeline  # noqa: E402
@@ -114,11 +115,8 @@ def wheel_agreement(poses: np.ndarray, wheel: np.ndarray, stamps: np.ndarray,
     j = np.searchsorted(stamps, stamps + window)
     ok = j < stamps.shape[0]
     i, j = np.flatnonzero(ok), j[ok]
-    dP = np.einsum('nij,njk->nik', invert(poses[i]), poses[j])
-    dW = np.einsum('nij,njk->nik', invert(wheel[i]), wheel[j])
-    E = np.einsum('nij,njk->nik', invert(dW), dP)
-    return (np.linalg.norm(E[:, :2, 3], axis=1),
-            np.degrees(np.abs(np.arctan2(E[:, 1, 0], E[:, 0, 0]))))
+    te, re = relative_errors(poses, wheel, np.column_stack([i, j]))
+    return te, np.degrees(re)
 
 
 def real_log(name: str, limit: int, use_wheels: bool, plots: Path = None,

@@ -22,15 +22,13 @@ Readings at or beyond the sensor's maximum range mean "no return" and become ``+
 
 from __future__ import annotations
 
-import bz2
 from dataclasses import dataclass, field
-import gzip
-import lzma
 from pathlib import Path
 from typing import Dict, Iterator, List, Optional, Sequence, TextIO, Tuple
 
 import numpy as np
 
+from .core.io import COMPRESSED_SUFFIXES, open_text
 from .core.types import FileFormatError
 
 CARMEN_SUFFIXES = ('.clf', '.log', '.carmen')
@@ -107,19 +105,9 @@ def is_carmen(path) -> bool:
     """Tell whether ``path`` is a file named like a CARMEN log (.clf, .log; .bz2/.gz too)."""
     p = Path(path)
     suffixes = [s.lower() for s in p.suffixes[-2:]]
-    if suffixes and suffixes[-1] in ('.bz2', '.gz', '.xz'):
+    if suffixes and suffixes[-1] in COMPRESSED_SUFFIXES:
         suffixes = suffixes[:-1]
     return p.is_file() and bool(suffixes) and suffixes[-1] in CARMEN_SUFFIXES
-
-
-def _open(path: Path) -> TextIO:
-    if path.suffix.lower() == '.bz2':
-        return bz2.open(path, 'rt', errors='replace')
-    if path.suffix.lower() == '.gz':
-        return gzip.open(path, 'rt', errors='replace')
-    if path.suffix.lower() == '.xz':
-        return lzma.open(path, 'rt', errors='replace')
-    return open(path, 'rt', errors='replace')
 
 
 def _even_spread(n: int) -> Tuple[float, float]:
@@ -188,7 +176,7 @@ def read_carmen(path, messages: Optional[Sequence[str]] = None) -> CarmenLog:
     odom_p: List[List[float]] = []
     wanted = set(messages) if messages else None
     try:
-        with _open(p) as fh:
+        with open_text(p) as fh:
             for name, f, stamp_text in _messages(fh, log.counts):
                 try:
                     if name == 'PARAM' and len(f) >= 1:

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from rangereg_ros.cli import CliError
-from rangereg_ros.eval.relations import LOCAL_SPAN_S, read_relations, relation_errors
+from rangereg_ros.eval.relations import LOCAL_SPAN_S, local_and_all, read_relations
 from rangereg_ros.eval.trajectory import Evaluation, evaluate, read_trajectory
 
 
@@ -114,9 +114,7 @@ def relations_report(est, args) -> dict:
         raise CliError(f'{args.est}: relations are found by stamp, and a KITTI file has none; '
                        'write the trajectory as TUM (--format tum)')
     rel = read_relations(args.relations)
-    tol = args.max_diff
-    local = relation_errors(est.stamps, est.poses, rel, max_diff=tol, max_span_s=args.max_span)
-    every = relation_errors(est.stamps, est.poses, rel, max_diff=tol, max_span_s=None)
+    local, every = local_and_all(est.stamps, est.poses, rel, args.max_diff, args.max_span)
     return {'relations': args.relations, 'local': local, 'all': every, 'file': rel}
 
 

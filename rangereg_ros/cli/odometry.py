@@ -20,7 +20,8 @@ import numpy as np
 from rangereg_ros.cli import parse_sets
 from rangereg_ros.cli.evaluate import format_table
 from rangereg_ros.core.geometry import invert
-from rangereg_ros.eval.relations import LOCAL_SPAN_S, read_relations, relation_errors
+from rangereg_ros.eval.relations import (LOCAL_SPAN_S, local_and_all, read_relations,
+                                         relation_errors)
 from rangereg_ros.eval.trajectory import deviation, evaluate, read_trajectory, write_trajectory
 from rangereg_ros.odometry.config import LASER_PRESET, NODE_DEFAULT_PRESET
 from rangereg_ros.odometry.offline import MapCollector, odometry_run, OdometryRun
@@ -178,8 +179,7 @@ def run(args) -> int:
 
 def relations_summary(relations, stamps, poses, wheel, name: str) -> str:
     """Lines scoring ``poses`` (and the wheels, where every scan had them) on ``relations``."""
-    local = relation_errors(stamps, poses, relations)
-    every = relation_errors(stamps, poses, relations, max_span_s=None)
+    local, every = local_and_all(stamps, poses, relations)
     lines = [f'relations {Path(name).name}: {int(local.found.sum())} of {len(relations)} '
              f'have both scans; local (span <= {LOCAL_SPAN_S:g} s) {local.line()}; '
              f'all {every.line()}']

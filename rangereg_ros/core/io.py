@@ -13,8 +13,11 @@ field-major layout, preceded by the compressed and uncompressed sizes as little-
 
 from __future__ import annotations
 
+import bz2
 from dataclasses import dataclass, field
+import gzip
 import io as io_module
+import lzma
 import os
 from pathlib import Path
 import re
@@ -72,6 +75,17 @@ class Cloud:
 # ------------------------------------------------------------------------------------------
 # Helpers
 # ------------------------------------------------------------------------------------------
+
+#: text files may come compressed; the opener by the last suffix
+_TEXT_OPENERS = {'.bz2': bz2.open, '.gz': gzip.open, '.xz': lzma.open}
+COMPRESSED_SUFFIXES = tuple(_TEXT_OPENERS)
+
+
+def open_text(path: PathLike):
+    """Open a text file for reading, decompressing ``.bz2``, ``.gz`` or ``.xz`` by suffix."""
+    p = Path(path)
+    return _TEXT_OPENERS.get(p.suffix.lower(), open)(p, 'rt', errors='replace')
+
 
 def _check_file(path: PathLike) -> Path:
     p = Path(path)

@@ -123,17 +123,18 @@ class TargetLevel:
         """Return the normals of the given rows (any index array shape)."""
         if self._given_normals is not None:
             return self._given_normals[rows]
-        if self._ensure is not None and self._features is not None:
-            self._ensure(rows)
-            return self._features.normals[rows]
-        return self.features.normals[rows]
+        return self._feature_rows(rows).normals[rows]
 
     def curvature_at(self, rows: np.ndarray) -> FloatArray:
         """Return the curvature of the given rows (any index array shape)."""
+        return self._feature_rows(rows).curvature[rows]
+
+    def _feature_rows(self, rows: np.ndarray) -> LocalFeatures:
+        """Return the features, the given rows filled (lazily given ones: only those)."""
         if self._ensure is not None and self._features is not None:
             self._ensure(rows)
-            return self._features.curvature[rows]
-        return self.features.curvature[rows]
+            return self._features
+        return self.features
 
     def _grid_neighbours(self) -> Optional[np.ndarray]:
         """

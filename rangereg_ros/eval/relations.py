@@ -18,17 +18,16 @@ frame of the scan at ``t_i``, both the laser's poses. A scan is found by its sta
 
 from __future__ import annotations
 
-import bz2
 from dataclasses import dataclass
-import gzip
-import lzma
 from pathlib import Path
-from typing import Dict, Optional
+from typing import Dict, Optional, Tuple
 
 import numpy as np
 
 from rangereg_ros.core.geometry import invert, pose_from_xyzrpy
+from rangereg_ros.core.io import open_text
 from rangereg_ros.core.types import FileFormatError
+from rangereg_ros.eval.trajectory import motion_errors
 
 #: relations whose two stamps are at most this far apart [s] are "local" (odometry-sized):
 #: the benchmark's Intel and fr079 relations fall in two groups, 95 % under 5 s and the loop
@@ -58,8 +57,7 @@ def read_relations(path) -> Relations:
     if not p.is_file():
         raise FileFormatError(f'{path}: no such relations file')
     rows = []
-    opener = {'.xz': lzma.open, '.bz2': bz2.open, '.gz': gzip.open}.get(p.suffix.lower(), open)
-    with opener(p, 'rt', errors='replace') as fh:
+    with open_text(p) as fh:
         for n, line in enumerate(fh, 1):
             text = line.split('#', 1)[0].strip()
             if not text:
@@ -156,7 +154,12 @@ def relation_errors(stamps, poses, relations: Relations, max_diff: float = 1e-3,
         used &= relations.span_s <= max_span_s
     a, b = order[i[used]], order[j[used]]
     delta = np.einsum('nij,njk->nik', invert(poses[a]), poses[b])
-    E = np.einsum('nij,njk->nik', invert(relations.T[used]), delta)
-    te = np.linalg.norm(E[:, :3, 3], axis=1)
-    c = np.clip((np.trace(E[:, :3, :3], axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
-    return RelationErrors(used, found, te, np.degrees(np.arccos(c)), max_span_s)
+    te, re = motion_errors(delta, relations.T[used])
+    return RelationErrors(used, found, te, np.degrees(re), max_span_s)
+
+
+def local_and_all(stamps, poses, relations: Relations, max_diff: float = 1e-3,
+                  max_span_s: float = LOCAL_SPAN_S) -> Tuple[RelationErrors, RelationErrors]:
+    """Score the local relations (span <= ``max_span_s``), then all of them."""
+    return (relation_errors(stamps, poses, relations, max_diff, max_span_s),
+            relation_errors(stamps, poses, relations, max_diff, None))

@@ -306,6 +306,11 @@ def relative_errors(P: np.ndarray, Q: np.ndarray, pairs: np.ndarray
     i, j = pairs[:, 0], pairs[:, 1]
     dP = np.einsum('nij,njk->nik', invert(P[i]), P[j])
     dQ = np.einsum('nij,njk->nik', invert(Q[i]), Q[j])
+    return motion_errors(dP, dQ)
+
+
+def motion_errors(dP: np.ndarray, dQ: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Return translation (m) and rotation angle (rad) of ``E = dQ^-1 dP`` per motion."""
     E = np.einsum('nij,njk->nik', invert(dQ), dP)
     te = np.linalg.norm(E[:, :3, 3], axis=1)
     c = np.clip((np.trace(E[:, :3, :3], axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
