@@ -142,3 +142,21 @@ def test_a_point_target_takes_its_normals_neighbourhoods_from_its_grid():
     assert np.allclose(np.abs(np.einsum('ij,ij->i', f.normals, f_ref.normals)), 1.0,
                        atol=1e-9)
     assert TargetLevel(pts)._grid_neighbours() is None     # no grid yet: the k-d tree
+
+
+def test_knn_rows_is_exact_where_the_k_nearest_lie_beyond_the_neighbouring_voxels():
+    """Sparse rows search up to three edges out, isolated ones go to the tree; all exact."""
+    from rangereg_ros.core.voxel_hash import grid_of, knn_rows
+    rng = np.random.default_rng(5)
+    pts = np.concatenate([rng.uniform(-2, 2, (1000, 3)),          # dense: 27 voxels suffice
+                          rng.uniform(-12, 12, (600, 3)),         # sparse: beyond one edge
+                          [[40.0, 40.0, 40.0]]])                  # isolated: the tree's
+    k = 10
+    g = grid_of(pts, 1.0)
+    near = g.knn(pts, k, g.edge)[1]
+    far = g.knn(pts, k, 3.0 * g.edge)[1]
+    assert (near[:, -1] < 0).sum() > 100 and (far[:, -1] < 0).sum() >= 1
+    built = []
+    idx = knn_rows(g, pts, k, lambda: built.append(1) or cKDTree(pts))
+    _, ref = cKDTree(pts).query(pts, k=k)
+    assert np.array_equal(np.sort(idx, axis=1), np.sort(ref, axis=1)) and built == [1]

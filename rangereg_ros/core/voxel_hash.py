@@ -530,19 +530,17 @@ def knn_rows(grid: 'VoxelHashGrid', points: Points, k: int, tree: Any = None) ->
     """
     Return the (N, k) rows of each of ``points``' k nearest in ``grid`` (a grid of them).
 
-    The grid's search is exact within its radius (one voxel edge here, so the query's voxel
-    and its 26 neighbours): rows with k points within the edge get a k-d tree's answer (but
-    for the order of exact distance ties); the few without are searched within three edges,
-    then by ``tree`` (a callable returning a k-d tree over ``points``, built only then).
-    When most rows are short (sparse ring scans: 88 % of the car pair's samples), they go to
-    the tree at once: the three-edge search visits 343 voxels a row and cost 10.8 ms against
-    the tree's 9.2 on those 7,900 samples.
+    One search within three voxel edges, exact there (a k-d tree's answer but for the order
+    of exact distance ties); the rings stop a row as soon as its k-th neighbour is nearer
+    than any unvisited voxel, so a row with k points in its own voxel and the 26 around it
+    costs what a one-edge search does. Rows without k neighbours within three edges are
+    answered by ``tree`` (a callable returning a k-d tree over ``points``, built only then).
+    (Searching one edge first, then three edges for the rows short there, visited the
+    short rows' near voxels twice: 4.4 against 3.2 ms on the real car pair's 4,427 samples,
+    40 % of them short, 0.91 against 0.59 ms on the outdoor pair's 1,081.)
     """
-    _, idx = grid.knn(points, k, grid.edge)
+    _, idx = grid.knn(points, k, 3.0 * grid.edge)
     short = np.flatnonzero(idx[:, -1] < 0)
-    if short.size and 2 * short.size <= len(points):
-        idx[short] = grid.knn(points[short], k, 3.0 * grid.edge)[1]
-        short = short[idx[short, -1] < 0]
     if short.size:
         from .geometry import query_workers     # geometry imports this module
         t = tree() if tree is not None else cKDTree(points)
