@@ -1,22 +1,21 @@
 """LiDAR odometry benchmark: our presets and kiss-icp over the same sequences, in one run.
 
-Sequences: simulated street and indoor (VLP-16; static scans and scans swept while moving,
-with deskewing on for both methods), the swept street written in every per-point time
-convention of ``rangereg simulate --time-convention`` (the same points, re-stamped and
-encoded as each driver does, decoded by the node's decoder; ours with ``deskew: auto``, kiss-icp
-given the same decoded times, which it normalises to the sweep itself), and the real outdoor
-pair koide3_gicp_outdoor_pair of the shared data (two scans; the reference T_target_source of
-small_gicp replaces drift), the real car pair libpointmatcher_car_pair (its reference pose
-gT), and the real 2-D laser logs of the shared data (``intel_2d``,
-``fr079_2d``, ``mit-csail_2d``: the first ``--laser-scans`` scans, the 2-D pipeline's
-defaults with the log's wheel odometry as the prior and without it; no ground truth, so the
-row gives the agreement with the wheel odometry over 1 s windows, as bench/laser_2d.py does,
-which also has the nanometre draws and the plots). Prints per sequence and method: KITTI
+Sequences: simulated street and indoor (VLP-16 and HDL-64E, rows ``street``, ``street_64``,
+...; static scans and scans swept while moving, with deskewing on for both methods), the swept
+street written in every per-point time convention of ``rangereg simulate --time-convention``
+(the same points, re-stamped and encoded as each driver does, decoded by the node's decoder;
+ours with ``deskew: auto``, kiss-icp given the same decoded times, which it normalises to the
+sweep itself), and the real outdoor pair koide3_gicp_outdoor_pair of the shared data (two
+scans; the reference T_target_source of small_gicp replaces drift), the real car pair
+libpointmatcher_car_pair (its reference pose gT), and the real 2-D laser logs of the shared
+data (``intel_2d``, ``fr079_2d``, ``mit-csail_2d``: the first ``--laser-scans`` scans, the 2-D
+pipeline's defaults with the log's wheel odometry as the prior and without it; no ground truth,
+so the row gives the agreement with the wheel odometry over 1 s windows, as bench/laser_2d.py
+does, which also has the nanometre draws and the plots). Prints per sequence and method: KITTI
 drift (% and deg/100 m; shorter segments when the run is under 100 m, as the evaluator says),
-ATE (aligned RMSE),
-milliseconds per scan and our time relative to kiss-icp's, measured in this process. On the
-convention rows each method is compared with the ground truth at its own pose instant: ours
-the sweep's middle (``ScanResult.stamp_s``), kiss-icp's the scan's last point.
+ATE (aligned RMSE), milliseconds per scan and our time relative to kiss-icp's, measured in this
+process. On the convention rows each method is compared with the ground truth at its own pose
+instant: ours the sweep's middle (``ScanResult.stamp_s``), kiss-icp's the scan's last point.
 
 Usage: python bench/odometry.py [--frames 120] [--presets lidar_odometry,default]
        [--conventions all|none|ouster,velodyne,...] [--convention-draws K]
@@ -48,12 +47,22 @@ from rangereg_ros.odometry.offline import InputScan, run_pipeline  # noqa: E402
 from rangereg_ros.sim.simulate import make_sequence, sweep_stamp_offset  # noqa: E402
 from rangereg_ros.eval.trajectory import evaluate, Trajectory  # noqa: E402
 
-SEQUENCES = [('street', False), ('street', True), ('indoor', False), ('indoor', True)]
+# (scene, swept, sensor): VLP-16 (29,000 points a scan) and HDL-64E (115,000 on the street)
+SEQUENCES = [(scene, sweep, sensor) for sensor in ('vlp16', 'hdl64')
+             for scene, sweep in (('street', False), ('street', True), ('indoor', False),
+                                  ('indoor', True))]
+
+
+def sequence_name(scene: str, sweep: bool, sensor: str) -> str:
+    """Row name: ``street``, ``street_swept``, ``street_64``, ``street_64_swept``, ..."""
+    return scene + ('_64' if sensor == 'hdl64' else '') + ('_swept' if sweep else '')
+
+
 LASER_LOGS = ('intel', 'fr079', 'mit-csail')
 
 
-def simulated(scene: str, sweep: bool, frames: int):
-    seq = make_sequence(scene, 'vlp16', frames=frames, sweep=sweep, seed=0)
+def simulated(scene: str, sweep: bool, frames: int, sensor: str = 'vlp16'):
+    seq = make_sequence(scene, sensor, frames=frames, sweep=sweep, seed=0)
     scans = [InputScan(s.index, s.stamp, s.points, s.times, str(s.index))
              for s in seq.scans()]
     stamps, poses = seq.ground_truth()
@@ -232,8 +241,9 @@ def main() -> int:
     ap.add_argument('--frames', type=int, default=130)
     ap.add_argument('--presets', default='lidar_odometry,default')
     ap.add_argument('--sequences', default='all',
-                    help='comma list of street,street_swept,indoor,indoor_swept,outdoor_pair,'
-                    'car_pair,intel_2d,fr079_2d,mit-csail_2d')
+                    help='comma list of street,street_swept,indoor,indoor_swept, the same with '
+                    '_64 after the scene (HDL-64E: street_64, street_64_swept, ...), '
+                    'outdoor_pair,car_pair,intel_2d,fr079_2d,mit-csail_2d')
     ap.add_argument('--laser-scans', type=int, default=3000,
                     help='scans of each real 2-D log (the *_2d rows; 0: all)')
     ap.add_argument('--conventions', default='all',
@@ -261,12 +271,12 @@ def main() -> int:
     print(head)
     print('-' * len(head))
     notes = []
-    for scene, sweep in SEQUENCES:
-        name = scene + ('_swept' if sweep else '')
+    for scene, sweep, sensor in SEQUENCES:
+        name = sequence_name(scene, sweep, sensor)
         if wanted is not None and name not in wanted:
             continue
         t0 = time.monotonic()
-        scans, gt = simulated(scene, sweep, args.frames)
+        scans, gt = simulated(scene, sweep, args.frames, sensor)
         ovr = overrides(scene, sweep)
         kiss = None
         rows = []
