@@ -125,6 +125,42 @@ def test_a_tunnel_scan_keeps_the_prior_along_the_tunnel(tunnel):
         assert abs(r.T_odom_sensor[1, 3]) < 0.01 and abs(r.T_odom_sensor[2, 3] - 0.0) < 0.01
 
 
+def nanometre_draw(scan, draw):
+    """``scan`` with every point moved by N(0, 1 nm) per axis (as bench/degeneracy_draws.py)."""
+    g = np.random.default_rng(1000 + draw)
+    return lambda x, rng: (lambda p: p + g.normal(0.0, 1e-9, p.shape))(scan(x, rng))
+
+
+def test_the_tunnel_holds_over_nanometre_draws():
+    """
+    Not one lucky draw: the outcome is chaotic, so the same tunnel is run 16 times.
+
+    The robot at rest slides along the tunnel on its second scan (a one-scan map, a ratio
+    below the threshold, a partial share); the motion prior must not keep that slide as a
+    velocity once the direction latches. 14 of these 16 hold (draws 8 and 13 fail); with
+    the slide kept as a velocity 10 did (draws 2, 8, 11, 12, 13 and 16 failed;
+    bench/degeneracy_draws.py --draws 32: 26 against 18 of 32).
+    """
+    held = [np.abs(along_error(run(nanometre_draw(tunnel_scan, d), 'lidar_odometry', TUNNEL,
+                                   24))).max() < 0.2 for d in range(1, 17)]
+    assert sum(held) >= 13, held
+
+
+def test_a_partial_share_keeps_the_predicted_motion_along_it():
+    """The motion the prior carries on: the prediction's along a partly weak direction."""
+    configs = node_configs('lidar_odometry', {'degeneracy.threshold': TUNNEL})
+    p = ScanPipeline(configs.registration, configs.pipeline)
+    p.pose = pose(1.0)
+    guess = pose(1.15, 0.0)                   # the prediction: 0.15 m along x
+    delta = pose(0.14, 0.02)                  # ICP's pose moved 0.14 along x, 0.02 along y
+    weak = ((1.0, 0.0, 0.0, 0.4),)            # x weak, share 0.4
+    out = p._prior_motion_where_partial(delta, guess, weak)
+    assert out[0, 3] == pytest.approx(0.15) and out[1, 3] == pytest.approx(0.02)
+    assert np.array_equal(out[:3, :3], delta[:3, :3])
+    for full_or_none in (((1.0, 0.0, 0.0, 1.0),), ((1.0, 0.0, 0.0, 0.0),), ()):
+        assert np.array_equal(p._prior_motion_where_partial(delta, guess, full_or_none), delta)
+
+
 def test_diagnostics_name_the_weak_direction(tunnel):
     d = diagnose(tunnel['on'][-1], Thresholds())
     assert d.level == WARN
