@@ -24,6 +24,8 @@
     deskew_stamp: auto
     deskew_time_field: ''
     local_map:
+      # 1 m outdoors; indoors (most returns within ~15 m) 0.5 m: on the simulated hall 1.8-6x
+      # less drift for 1.2-1.7x the time, still 0.34-0.43x kiss-icp's (README, voxel size)
       voxel_size: 1.0
       points_per_voxel: 20
       max_points: 300000
