@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import os
 from pathlib import Path
+import re
 import subprocess
 import sys
 import threading
@@ -186,6 +187,10 @@ def main() -> int:
     t_spawn = time.monotonic()
     node_proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL,
                                  stderr=subprocess.PIPE, text=True)
+    # the node's log, drained as it comes (a full pipe would block the node's logging)
+    node_log: list = []
+    threading.Thread(target=lambda: node_log.extend(iter(node_proc.stderr.readline, '')),
+                     daemon=True).start()
     rclpy.init(args=[])   # our own argv (--set k:=v) is not ROS arguments
     node = rclpy.create_node('throughput_publisher', start_parameter_services=False)
     pub = node.create_publisher(PointCloud2, '/bench/points', qos_profile_sensor_data)
@@ -217,7 +222,8 @@ def main() -> int:
            or node.count_publishers('/bench/scan_aligner/pose') == 0):
         executor.spin_once(timeout_sec=0.1)
         if time.monotonic() > deadline or node_proc.poll() is not None:
-            print('scan_aligner did not start:', node_proc.stderr.read() if
+            time.sleep(0.5)
+            print('scan_aligner did not start:', ''.join(node_log) if
                   node_proc.poll() is not None else 'timeout', file=sys.stderr)
             node_proc.kill()
             return 1
@@ -299,9 +305,12 @@ def main() -> int:
           f'processed {diag.get("processed", "?")}  skipped {diag.get("skipped", "?")}  '
           f'dropped invalid {diag.get("dropped_invalid", "?")}  failed {diag.get("failed", "?")}'
           f'  poses back {len(poses)}')
-    print(f'start-up: node up (its publishers discovered) {t_up:.2f} s after the process '
-          f'started' + (f'; the first cloud\'s pose came back after {lat[0]:.0f} ms'
-                        if lat.size else ''))
+    ready = [m.group(1) for m in map(re.compile(r'ready ([0-9.]+) s after the process').search,
+                                     node_log) if m]
+    print(f'start-up: the node ready {ready[0] + " s" if ready else "(not logged)"} after its '
+          f'process started, by its own log; discovered by this process (its publishers) '
+          f'after {t_up:.2f} s' + (f'; the first cloud\'s pose came back after {lat[0]:.0f} ms'
+                                   if lat.size else ''))
     if lat.size:
         print(f'end-to-end latency ms: p50 {np.percentile(lat, 50):.1f}  '
               f'p95 {np.percentile(lat, 95):.1f}  max {lat.max():.1f}')

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+import re
 import subprocess
 import sys
 import time
@@ -125,6 +126,9 @@ def test_executable_tracks_the_outdoor_pair_across_processes(installed, tmp_path
         log.close()
     assert rc == 0, output
     assert 'aligning points to local_map' in output
+    # its own start-up, told apart from DDS discovery (bench/node_throughput.py prints both)
+    ready = re.search(r'ready ([0-9.]+) s after the process started', output)
+    assert ready and 0.0 < float(ready.group(1)) < 120.0, output
 
 
 @pytest.mark.parametrize('args,message', [

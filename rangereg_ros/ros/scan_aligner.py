@@ -182,9 +182,11 @@ class ScanAligner(Node):
         self._worker = threading.Thread(target=self._work, name='scan_aligner_worker',
                                         daemon=True)
         self._worker.start()
+        age = process_age_s()
         self.get_logger().info(
             f'aligning {"scan" if n["input"] == "laser_scan" else "points"} to '
-            f'{self.configs.pipeline.reference} with {self.configs.registration!r}')
+            f'{self.configs.pipeline.reference} with {self.configs.registration!r}; ready'
+            + (f' {age:.2f} s after the process started' if age is not None else ''))
 
     # ------------------------------------------------------------------ parameters
     def _on_set_parameters(self, params) -> SetParametersResult:
@@ -687,6 +689,25 @@ def _check_frames(configs: Configs) -> None:
                      configs.pipeline.reference == 'model')
     except FrameError as err:
         raise ConfigError(str(err)) from None
+
+
+def process_age_s() -> Optional[float]:
+    """
+    Return the seconds since this process started (Linux ``/proc``; None elsewhere).
+
+    The node logs it when it is subscribed and ready, so that its own start-up (imports,
+    parameters, the kernels' load) can be told apart from the time DDS discovery takes.
+    """
+    try:
+        with open('/proc/self/stat') as f:
+            after_name = f.read().rsplit(')', 1)[1].split()
+        with open('/proc/uptime') as f:
+            uptime = float(f.read().split()[0])
+        # starttime is field 22 of stat(5), in clock ticks after boot; fields 3.. follow the
+        # parenthesised command name
+        return uptime - int(after_name[19]) / os.sysconf('SC_CLK_TCK')
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def main(args: Optional[List[str]] = None) -> int:
