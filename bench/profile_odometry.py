@@ -32,11 +32,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     ap.add_argument('--scene', default='street', choices=('street', 'indoor'))
     ap.add_argument('--sweep', action='store_true', help='scans swept while moving (deskew)')
+    ap.add_argument('--sensor', default='vlp16', choices=('vlp16', 'hdl64'))
     ap.add_argument('--frames', type=int, default=130)
     ap.add_argument('--preset', default='lidar_odometry')
     ap.add_argument('--top', type=int, default=25)
     args = ap.parse_args()
-    scans, _ = simulated(args.scene, args.sweep, args.frames)
+    scans, _ = simulated(args.scene, args.sweep, args.frames, args.sensor)
     configs = node_configs(args.preset, overrides(args.scene, args.sweep))
     run_pipeline(iter(scans[:5]), configs, on_skip=lambda m: None)     # kernels, caches
     prof = cProfile.Profile(time.process_time)
