@@ -115,7 +115,7 @@ def relations_report(est, args) -> dict:
                        'write the trajectory as TUM (--format tum)')
     rel = read_relations(args.relations)
     local, every = local_and_all(est.stamps, est.poses, rel, args.max_diff, args.max_span)
-    return {'relations': args.relations, 'local': local, 'all': every, 'file': rel}
+    return {'local': local, 'all': every, 'file': rel}
 
 
 def plot_relations(path: str, report: dict, label: str) -> None:
@@ -151,23 +151,21 @@ def run(args) -> int:
     rel = relations_report(est, args) if args.relations else None
     rel_json = None if rel is None else {'local': rel['local'].summary(),
                                          'all': rel['all'].summary()}
-    if rel is not None:
-        if args.plot and args.gt is None:
+    if rel is not None and not args.json:
+        loc = rel['local']
+        print(f'{Path(args.est).name} against {Path(args.relations).name}: '
+              f'{int(loc.found.sum())} of {loc.found.size} relations have both scans '
+              f'(stamps within {args.max_diff:g} s)')
+        print(f'  local (span <= {args.max_span:g} s)  {loc.line()}')
+        print(f'  all relations       {rel["all"].line()}')
+    if args.gt is None:                   # relations only
+        if args.plot:
             plot_relations(args.plot, rel, Path(args.est).name)
-        if args.json and args.gt is None:
+        if args.json:
             print(json.dumps(_clean(rel_json)))
-            return 0
-        if not args.json:
-            loc = rel['local']
-            print(f'{Path(args.est).name} against {Path(args.relations).name}: '
-                  f'{int(loc.found.sum())} of {loc.found.size} relations have both scans '
-                  f'(stamps within {args.max_diff:g} s)')
-            print(f'  local (span <= {args.max_span:g} s)  {loc.line()}')
-            print(f'  all relations       {rel["all"].line()}')
-        if args.gt is None:
-            if args.plot:
-                print(f'plot written to {args.plot}')
-            return 0
+        elif args.plot:
+            print(f'plot written to {args.plot}')
+        return 0
     gt = read_trajectory(args.gt, args.format)
     ev = evaluate(est, gt, max_diff=args.max_diff, rpe_delta_m=args.delta)
     if args.plot:

@@ -493,7 +493,7 @@ class VoxelHashGrid:
         """
         q = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
         r = self._radius(max_distance)
-        limit = np.int64(max_birth if max_birth >= 0 else np.iinfo(np.int64).max)
+        limit = self._birth_limits(max_birth, 1)[0]
         return _nearest(q, r, self.edge, _ring_offsets(r, self.edge), self._coords,
                         self._state, self._count, self._slots, self._points, self._mask,
                         self._birth, limit)
@@ -508,14 +508,20 @@ class VoxelHashGrid:
         """
         q = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
         r = self._radius(max_distance)
-        limit = np.atleast_1d(np.asarray(max_birth, dtype=np.int64)).copy()
-        if limit.shape[0] not in (1, q.shape[0]):
-            raise ValueError(f'max_birth: one limit or one per query, got {limit.shape[0]} '
-                             f'for {q.shape[0]} queries')
-        limit[limit < 0] = np.iinfo(np.int64).max
+        limit = self._birth_limits(max_birth, q.shape[0])
         return _knn(q, int(k), r, self.edge, _ring_offsets(r, self.edge), self._coords,
                     self._state, self._count, self._slots, self._points, self._mask,
                     self._birth, limit)
+
+    @staticmethod
+    def _birth_limits(max_birth: Any, n: int) -> np.ndarray:
+        """Return the kernels' birth limits: one or ``n`` (one per query); -1 (none): int64 max."""
+        limit = np.atleast_1d(np.asarray(max_birth, dtype=np.int64)).copy()
+        if limit.shape[0] not in (1, n):
+            raise ValueError(f'max_birth: one limit or one per query, got {limit.shape[0]} '
+                             f'for {n} queries')
+        limit[limit < 0] = np.iinfo(np.int64).max
+        return limit
 
     def _radius(self, max_distance: float) -> float:
         r = float(max_distance)
