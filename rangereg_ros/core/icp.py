@@ -72,17 +72,21 @@ def _revisited(T: Transform, recent: List[Transform], t_tol: float, r_tol: float
 
 def _sample_neighbours(pts: FloatArray, k: int, spacing: float) -> Optional[np.ndarray]:
     """
-    Each sample's k nearest samples from a voxel hash grid of edge 2 x ``spacing`` (or None).
+    Each sample's k nearest samples from a voxel hash grid of edge 4 x ``spacing`` (or None).
 
     A voxel sampler keeps about one point per ``spacing``, so the k = 10-20 neighbours of a
     surface sample lie within about two spacings: the grid answers most rows from the 27
-    voxels around them, exactly (:func:`~.voxel_hash.knn_rows`), at less than half a k-d
-    tree's build and threaded query on 3,800 street samples (1.9 against 4.3 ms). None (the
-    tree then) when the spacing is unknown, the samples are fewer than k or too clustered.
+    voxels around them, exactly (:func:`~.voxel_hash.knn_rows`). The search's cost is mostly
+    its voxel lookups, so coarse voxels pay: with 4 spacings (at most 5^3 samples a voxel,
+    under :func:`~.voxel_hash.grid_of`'s cap) against 2, 3.2 against 4.3 ms on the real car
+    pair's 4,427 samples, 0.52 against 1.02 ms on the outdoor pair's 1,081, 1.4 against 2.1
+    ms on a simulated VLP-16 street's 2,200; the same neighbours (both exact). A k-d tree's
+    build and threaded query takes 5.0 and 1.0 ms there. None (the tree then) when the
+    spacing is unknown, the samples are fewer than k or too clustered.
     """
     if not spacing > 0 or len(pts) <= k:
         return None
-    grid = grid_of(pts, 2.0 * spacing)
+    grid = grid_of(pts, 4.0 * spacing)
     if grid is None:
         return None
     return knn_rows(grid, pts, k)
