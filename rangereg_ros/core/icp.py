@@ -340,10 +340,15 @@ class Registration:
                     converged = True
                     break
                 recent = (recent + [T])[-_CYCLE:]
-            last = (pts, nrm, cov, curv, rows, tgt, gate, scale)
-        pts, nrm, cov, curv, rows, tgt, gate, scale = last
+            last = (pts, nrm, cov, curv, rows, tgt, gate, scale, corr)
+        pts, nrm, cov, curv, rows, tgt, gate, scale, corr = last
         T = orthonormalize(T)
-        corr, w = self._pairs(T, pts, nrm, cov, curv, tgt, gate, scale, targets.resolution)
+        # The solution's pairs: the last iteration's, re-evaluated at T without a search (it
+        # moved T by less than the tolerances when converged; the search cost one iteration's
+        # nearest-neighbour pass: 0.7 ms of the real car pair's 13). A model target's closest
+        # points move with T: searched again.
+        corr, w = self._pairs(T, pts, nrm, cov, curv, tgt, gate, scale, targets.resolution,
+                              fixed=corr if tgt.model is None else None)
         if len(corr) < self.metric.min_pairs:
             raise RegistrationError(f'only {len(corr)} correspondences at the solution')
         r = self.metric.residuals(corr)
@@ -412,10 +417,23 @@ class Registration:
                 cov = regularized_covariances(feats, f.covariance_epsilon)
         return pts, nrm, cov, curv, rows
 
-    def _pairs(self, T, pts, nrm, cov, curv, tgt: TargetLevel, gate, scale, res):
+    def _pairs(self, T, pts, nrm, cov, curv, tgt: TargetLevel, gate, scale, res,
+               fixed: Optional[Correspondences] = None):
+        """
+        The weighted pairs at ``T``: matched, rejected, weighted, with what the metric needs.
+
+        ``fixed`` (pairs of a point-set target from an earlier ``T``): its source and target
+        rows are kept and re-evaluated at ``T`` instead of searched again.
+        """
         moved = transform_points(T, pts)
         mn = None if nrm is None else rotate_vectors(T, nrm)
-        corr = self.matcher(moved, tgt, gate, source_normals=mn, source_curvature=curv)
+        if fixed is None:
+            corr = self.matcher(moved, tgt, gate, source_normals=mn, source_curvature=curv)
+        else:
+            si = fixed.source_idx
+            d = np.linalg.norm(moved[si] - fixed.target_points, axis=1)
+            corr = Correspondences(si, fixed.target_idx, moved[si], fixed.target_points, d,
+                                   target_normals=fixed.target_normals)
         si = corr.source_idx
         if mn is not None:
             corr.source_normals = mn[si]
@@ -439,7 +457,7 @@ class Registration:
             if tgt.model is not None:
                 corr.target_cov = plane_covariances(corr.target_normals, tgt.covariance_epsilon)
             else:
-                corr.target_cov = tgt.covariances_at(corr.target_idx)
+                corr.target_cov = tgt.covariances_at(corr.target_idx, corr.target_normals)
         return corr, w
 
     def _uncertainty(self, corr: Correspondences, w, pts):

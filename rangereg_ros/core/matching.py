@@ -113,11 +113,17 @@ class TargetLevel:
         self._grid = False if g is None else g
         return g
 
-    def covariances_at(self, rows: np.ndarray) -> FloatArray:
-        """Return the GICP covariances of the given rows (computed for those rows only)."""
+    def covariances_at(self, rows: np.ndarray, normals: Optional[Normals] = None
+                       ) -> FloatArray:
+        """
+        Return the GICP covariances of the given rows (computed for those rows only).
+
+        ``normals``: :meth:`normals_at` of the same rows, when the caller has them already.
+        """
         if self._cov is not None:
             return self._cov[rows]
-        return plane_covariances(self.normals_at(rows), self.covariance_epsilon)
+        return plane_covariances(self.normals_at(rows) if normals is None else normals,
+                                 self.covariance_epsilon)
 
     def normals_at(self, rows: np.ndarray) -> Normals:
         """Return the normals of the given rows (any index array shape)."""
