@@ -63,14 +63,17 @@ def test_isolation_core_imports_no_other_layer_and_no_bag_library():
     assert bad == [], f'rangereg_ros.core imported ROS or bag modules: {bad}'
 
 
-@pytest.mark.parametrize('given, expected', [(None, 'PASSIVE'), ('ACTIVE', 'ACTIVE')])
-def test_the_package_lets_openmp_threads_sleep_unless_told_otherwise(given, expected):
-    """The package lets numba's OpenMP threads sleep after each kernel (its __init__)."""
-    env = {k: v for k, v in os.environ.items() if k != 'OMP_WAIT_POLICY'}
-    if given is not None:
-        env['OMP_WAIT_POLICY'] = given
-    out = subprocess.run([sys.executable, '-c', 'import os, rangereg_ros; '
-                          'print(os.environ["OMP_WAIT_POLICY"])'], capture_output=True,
-                         text=True, cwd=REPO, env=env, timeout=60)
+@pytest.mark.parametrize('given, expected', [
+    ({}, ('', '10000')), ({'OMP_WAIT_POLICY': 'PASSIVE'}, ('PASSIVE', '')),
+    ({'GOMP_SPINCOUNT': '0'}, ('', '0'))])
+def test_the_package_bounds_the_openmp_threads_spin_unless_told_otherwise(given, expected):
+    """Numba's OpenMP threads spin briefly after each kernel, then sleep (the __init__)."""
+    env = {k: v for k, v in os.environ.items()
+           if k not in ('OMP_WAIT_POLICY', 'GOMP_SPINCOUNT')}
+    env.update(given)
+    out = subprocess.run([sys.executable, '-c', 'import os, rangereg_ros; print('
+                          'os.environ.get("OMP_WAIT_POLICY", ""), '
+                          'os.environ.get("GOMP_SPINCOUNT", ""), sep=",")'],
+                         capture_output=True, text=True, cwd=REPO, env=env, timeout=60)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == expected
+    assert tuple(out.stdout.strip().split(',')) == expected

@@ -420,7 +420,7 @@ class Registration:
     def _pairs(self, T, pts, nrm, cov, curv, tgt: TargetLevel, gate, scale, res,
                fixed: Optional[Correspondences] = None):
         """
-        The weighted pairs at ``T``: matched, rejected, weighted, with what the metric needs.
+        Return the pairs at ``T``: matched, rejected, weighted, with what the metric needs.
 
         ``fixed`` (pairs of a point-set target from an earlier ``T``): its source and target
         rows are kept and re-evaluated at ``T`` instead of searched again.
