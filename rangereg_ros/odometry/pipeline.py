@@ -316,8 +316,9 @@ class ScanPipeline:
                 f'scan has {n} valid points of {n_in} (need {cfg.min_points}; '
                 f'{nonfinite} non-finite, range filter '
                 f'[{cfg.min_range}, {cfg.max_range}] m)')
-        # principal spreads: collinear or identical points cannot be registered
-        sub = pts[:: max(1, n // 5000)]
+        # principal spreads: collinear or identical points cannot be registered (from about
+        # 1,000 points: 0.03 ms, 0.12 from 5,000)
+        sub = pts[:: max(1, n // 1000)]
         ev = np.linalg.eigvalsh(np.cov(sub.T))
         spread = float(np.sqrt(max(ev[1], 0.0)))
         if spread < cfg.min_spread:

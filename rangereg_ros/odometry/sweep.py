@@ -346,7 +346,8 @@ def dask_client(scheduler: Optional[str] = None, workers: Optional[int] = None,
     Open a ``distributed.Client`` on the cluster at ``scheduler``, else on an embedded one.
 
     The embedded cluster is a ``LocalCluster`` of ``workers`` processes (default: the core
-    count) with one thread each, listening on 127.0.0.1 only, without a dashboard. A
+    count) with one thread each and the cores / workers numba threads (``NUMBA_NUM_THREADS``
+    unless set), listening on 127.0.0.1 only, without a dashboard. A
     scheduler that cannot be reached within ``connect_s``, that has no worker within
     ``timeout_s``, or whose workers cannot import this package raises ValueError.
     """
@@ -378,11 +379,18 @@ def dask_client(scheduler: Optional[str] = None, workers: Optional[int] = None,
     # os.environ (distributed.nanny.pre-spawn-environ): put it back afterwards. Without
     # MALLOC_TRIM_THRESHOLD_, which fixes glibc's trim threshold and so turns its dynamic mmap
     # threshold off: the pairs ran 25-30 % slower with it (bench/sweep.py).
-    saved = {k: os.environ.get(k) for k in ['PYTHONHASHSEED', *dask.config.get(
-        'distributed.nanny.pre-spawn-environ')]}
+    # Each worker's numba kernels get its share of the cores: two workers on two cores with
+    # two numba threads each, whose OpenMP threads spin a while after every kernel (the
+    # package's GOMP_SPINCOUNT), ran 4 pairs in 2.82 s against 1.78 s on one worker.
+    threads = str(max(1, (os.cpu_count() or 1) // n))
+    saved = {k: os.environ.get(k) for k in ['PYTHONHASHSEED', 'NUMBA_NUM_THREADS',
+                                            *dask.config.get(
+                                                'distributed.nanny.pre-spawn-environ')]}
     try:
         with dask.config.set({'distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_':
-                              None}), \
+                              None,
+                              'distributed.nanny.pre-spawn-environ.NUMBA_NUM_THREADS':
+                              os.environ.get('NUMBA_NUM_THREADS', threads)}), \
                 distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                          host='127.0.0.1', dashboard_address=None,
                                          silence_logs=logging.ERROR) as cluster, \
