@@ -173,3 +173,28 @@ def test_icp_loop_stops_on_a_pose_it_has_visited():
     assert _revisited(T2, [T0, T1], 1e-5, 1e-5)
     assert not _revisited(T2, [T1], 1e-5, 1e-5)              # the previous pose: the step test
     assert not _revisited(step @ T1, [T0, T1], 1e-5, 1e-5)
+
+
+def test_the_solution_s_pairs_are_the_last_iteration_s_at_the_final_pose(scans, monkeypatch):
+    # one search per iteration and none after: the last iteration's pairs, re-evaluated at
+    # the final pose, give the result's residuals (point-to-point: the pairs' distances)
+    from rangereg_ros.core.matching import ClosestPointMatcher
+    searches = []
+    call = ClosestPointMatcher.__call__
+
+    def counted(self, *a, **k):
+        searches.append(1)
+        return call(self, *a, **k)
+    monkeypatch.setattr(ClosestPointMatcher, '__call__', counted)
+    source, target = scans
+    cfg = default_config().with_overrides({'schedule.scales': [1.0],
+                                           'metric': 'point_to_point', 'solver': 'svd',
+                                           'sampling.apply_to': 'source'})
+    res = Registration(cfg).register(source, target, np.eye(4))
+    assert len(searches) == res.iterations
+    src, tgt = np.asarray(source.points if hasattr(source, 'points') else source), \
+        np.asarray(target.points if hasattr(target, 'points') else target)
+    T = res.T_target_source
+    moved = src[res.correspondences[:, 0]] @ T[:3, :3].T + T[:3, 3]
+    np.testing.assert_allclose(res.residuals, np.linalg.norm(
+        moved - tgt[res.correspondences[:, 1]], axis=1), rtol=0, atol=1e-12)
