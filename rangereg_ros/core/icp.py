@@ -343,10 +343,10 @@ class Registration:
             last = (pts, nrm, cov, curv, rows, tgt, gate, scale, corr)
         pts, nrm, cov, curv, rows, tgt, gate, scale, corr = last
         T = orthonormalize(T)
-        # The solution's pairs: the last iteration's, re-evaluated at T without a search (it
-        # moved T by less than the tolerances when converged; the search cost one iteration's
-        # nearest-neighbour pass: 0.7 ms of the real car pair's 13). A model target's closest
-        # points move with T: searched again.
+        # The solution's pairs: the last iteration's, re-evaluated at T without a search (the
+        # last step moved T by less than the tolerances when converged; a search there cost a
+        # whole nearest-neighbour pass, 0.7 ms on the real car pair, for the same pairs). A
+        # model target's closest points move with T: searched again.
         corr, w = self._pairs(T, pts, nrm, cov, curv, tgt, gate, scale, targets.resolution,
                               fixed=corr if tgt.model is None else None)
         if len(corr) < self.metric.min_pairs:
