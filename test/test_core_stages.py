@@ -192,9 +192,7 @@ def test_the_solution_s_pairs_are_the_last_iteration_s_at_the_final_pose(scans, 
                                            'sampling.apply_to': 'source'})
     res = Registration(cfg).register(source, target, np.eye(4))
     assert len(searches) == res.iterations
-    src, tgt = np.asarray(source.points if hasattr(source, 'points') else source), \
-        np.asarray(target.points if hasattr(target, 'points') else target)
     T = res.T_target_source
-    moved = src[res.correspondences[:, 0]] @ T[:3, :3].T + T[:3, 3]
+    moved = source[res.correspondences[:, 0]] @ T[:3, :3].T + T[:3, 3]
     np.testing.assert_allclose(res.residuals, np.linalg.norm(
-        moved - tgt[res.correspondences[:, 1]], axis=1), rtol=0, atol=1e-12)
+        moved - target[res.correspondences[:, 1]], axis=1), rtol=0, atol=1e-12)

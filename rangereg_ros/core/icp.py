@@ -23,7 +23,7 @@ from .config import load_config, RegistrationConfig
 from .geometry import (estimate_features, LocalFeatures, orthonormalize, plane_covariances,
                        project_planar, regularized_covariances, rotate_covariances,
                        rotate_vectors, rotation_angle, transform_points)
-from .matching import TargetLevel
+from .matching import pair_up, TargetLevel
 from .metrics import METRICS
 from .models import PointSet
 from .rejection import RejectionContext
@@ -430,10 +430,8 @@ class Registration:
         if fixed is None:
             corr = self.matcher(moved, tgt, gate, source_normals=mn, source_curvature=curv)
         else:
-            si = fixed.source_idx
-            d = np.linalg.norm(moved[si] - fixed.target_points, axis=1)
-            corr = Correspondences(si, fixed.target_idx, moved[si], fixed.target_points, d,
-                                   target_normals=fixed.target_normals)
+            corr = pair_up(fixed.source_idx, fixed.target_idx, moved, tgt,
+                           fixed.target_points, fixed.target_normals)
         si = corr.source_idx
         if mn is not None:
             corr.source_normals = mn[si]

@@ -230,13 +230,19 @@ class Matcher:
 MATCHERS: Registry[Matcher] = Registry('matching')
 
 
-def _pairs(src_idx, tgt_idx, source, target: TargetLevel, tgt_points=None,
-           tgt_normals=None, distances=None) -> Correspondences:
+def pair_up(src_idx, tgt_idx, source, target: TargetLevel, tgt_points=None,
+            tgt_normals=None, distances=None) -> Correspondences:
+    """
+    Pair ``source[src_idx]`` with ``tgt_points`` (default: the target's rows ``tgt_idx``).
+
+    ``distances`` default to the pairs' Euclidean ones. The matchers' one constructor of
+    their result, and the loop's for re-evaluating pairs at a new pose.
+    """
+    sp = source[src_idx]
     tp = target.points[tgt_idx] if tgt_points is None else tgt_points
-    d = np.linalg.norm(source[src_idx] - tp, axis=1) if distances is None else distances
-    return Correspondences(source_idx=src_idx, target_idx=tgt_idx,
-                           source_points=source[src_idx], target_points=tp, distances=d,
-                           target_normals=tgt_normals)
+    d = np.linalg.norm(sp - tp, axis=1) if distances is None else distances
+    return Correspondences(source_idx=src_idx, target_idx=tgt_idx, source_points=sp,
+                           target_points=tp, distances=d, target_normals=tgt_normals)
 
 
 def _candidates(source: Points, target: TargetLevel, k: int, max_distance: float):
@@ -264,11 +270,11 @@ class ClosestPointMatcher(Matcher):
         if target.model is not None:
             cp = target.model.closest_points(source)
             keep = np.flatnonzero(cp.distances <= max_distance)
-            c = _pairs(keep, cp.index[keep], source, target, cp.points[keep], cp.normals[keep])
+            c = pair_up(keep, cp.index[keep], source, target, cp.points[keep], cp.normals[keep])
             return c
         d, j = target.nearest(source, max_distance)
         keep = np.flatnonzero(np.isfinite(d))
-        return _pairs(keep, j[keep], source, target, distances=d[keep])
+        return pair_up(keep, j[keep], source, target, distances=d[keep])
 
 
 @MATCHERS.register('normal_shooting')
@@ -293,7 +299,7 @@ class NormalShootingMatcher(Matcher):
         perp_sq[~valid] = np.inf
         best = np.argmin(perp_sq, axis=1)
         keep = np.flatnonzero(valid[np.arange(len(source)), best])
-        return _pairs(keep, jj[keep, best[keep]], source, target)
+        return pair_up(keep, jj[keep, best[keep]], source, target)
 
 
 @MATCHERS.register('projection')
@@ -397,7 +403,7 @@ class ProjectionMatcher(Matcher):
                 best_d[better] = dd[better]
                 best_j[better] = j[better]
         keep = np.flatnonzero(best_d <= max_distance)
-        return _pairs(keep, best_j[keep], source, target)
+        return pair_up(keep, best_j[keep], source, target)
 
 
 @MATCHERS.register('compatible')
@@ -429,4 +435,4 @@ class CompatibleMatcher(Matcher):
         d = np.where(valid, d, np.inf)
         best = np.argmin(d, axis=1)
         keep = np.flatnonzero(np.isfinite(d[np.arange(len(source)), best]))
-        return _pairs(keep, jj[keep, best[keep]], source, target)
+        return pair_up(keep, jj[keep, best[keep]], source, target)
